@@ -8,6 +8,9 @@ Graph split (docs/perception.md): ONE graph with two independent paths.
   ``vlines``, ``hlines``, each ``(B, H, W)`` uint8 0/1.
 - input ``features`` ``(N, 10)`` float32 (:func:`polenet.runtime.features.segment_features`), output
   ``scores`` ``(N,)`` float32 probabilities (learned normalisation + MLP inside the graph).
+- models whose classifier takes the ``pixel_score`` feature: ``features`` is ``(N, 11)`` and the pixel
+  path also outputs ``pole_prob`` ``(B, H, W)`` float32, the PixelNet probability the runtime averages
+  over each segment.
 
 Connected components, top-K and Hu moments run between the two paths in OpenCV/NumPy
 (:mod:`polenet.runtime.features`); onnxruntime computes only the outputs asked for, so the runtime calls
@@ -27,7 +30,7 @@ from torch import nn
 from polenet._version import __version__
 from polenet.atomic import atomic_path
 from polenet.perception.model import PolePerception
-from polenet.runtime.features import FEATURE_NAMES, HU_SCALES, N_FEATURES
+from polenet.runtime.features import FEATURE_NAMES, HU_SCALES, N_FEATURES, PIXEL_SCORE
 
 __all__ = ["InferenceGraph", "export_model", "PIXEL_OUTPUTS", "INPUT_ENCODING"]
 
@@ -35,7 +38,7 @@ log = logging.getLogger(__name__)
 
 PIXEL_OUTPUTS = ("segment_mask", "colour_mask", "edges", "vlines", "hlines")
 INPUT_ENCODING = ("image: (B, H, W, 3) float32 BGR raw sensor values (uint8 or uint16 cast to float); "
-                  "white_level: (1,) float32 full-scale value; features: (N, 10) float32")
+                  "white_level: (1,) float32 full-scale value; features: (N, F) float32, F = len(feature_names)")
 OPSET = 18
 #: graph layout version, checked by the runtime (polenet.runtime.model.SUPPORTED_FORMATS)
 POLENET_FORMAT = "1"
@@ -55,6 +58,8 @@ class InferenceGraph(nn.Module):
         px = self.perception.pixel_forward(rgb.clamp(0.0, 1.0), hard=True)
         maps = tuple(px[k if k != "colour_mask" else "colour"][:, 0].to(torch.uint8) for k in PIXEL_OUTPUTS)
         scores = self.perception.classify(features)  # (N,)
+        if self.perception.pixel_score:
+            return (*maps, px["pole_prob"][:, 0].to(torch.float32), scores)
         return (*maps, scores)
 
 
@@ -65,7 +70,7 @@ def _metadata(perception: PolePerception, metadata: dict) -> dict[str, str]:
         "polenet_format": POLENET_FORMAT,
         "learned_bounds": json.dumps(perception.colour.bounds()),
         "hue_scale": "radians [0, 2pi)",
-        "feature_names": json.dumps(list(FEATURE_NAMES)),
+        "feature_names": json.dumps(list(FEATURE_NAMES) + ([PIXEL_SCORE] if perception.pixel_score else [])),
         "feature_hu_scales": json.dumps([float(s) for s in HU_SCALES]),
         "feature_normalisation": json.dumps({"mean": clf.feature_mean.tolist(), "std": clf.feature_std.tolist()}),
         "decision_threshold": repr(float(perception.decision_threshold)),
@@ -110,7 +115,8 @@ def export_model(perception: PolePerception, out_path: str | os.PathLike, metada
     out_path = Path(out_path)
     graph = InferenceGraph(perception).eval()
     # batch 2 in the example: torch.export specialises sizes 0 and 1
-    example = (torch.rand(2, 64, 96, 3) * 255, torch.tensor([255.0]), torch.zeros(4, N_FEATURES))
+    example = (torch.rand(2, 64, 96, 3) * 255, torch.tensor([255.0]),
+               torch.zeros(4, N_FEATURES + perception.pixel_score))
     dynamic = {
         "image": {0: torch.export.Dim("batch", min=1, max=64), 1: torch.export.Dim("height", min=8, max=8192),
                   2: torch.export.Dim("width", min=8, max=8192)},
@@ -124,7 +130,8 @@ def export_model(perception: PolePerception, out_path: str | os.PathLike, metada
         onnx_program = torch.onnx.export(
             program, dynamo=True, opset_version=OPSET,
             input_names=["image", "white_level", "features"],
-            output_names=[*PIXEL_OUTPUTS, "scores"], report=False, verbose=False,
+            output_names=[*PIXEL_OUTPUTS, *(["pole_prob"] if perception.pixel_score else []), "scores"],
+            report=False, verbose=False,
         )
     model = onnx_program.model_proto
     _name_dims(model)

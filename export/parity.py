@@ -32,7 +32,7 @@ def parity_report(perception, path: str | os.PathLike, images: list[np.ndarray] 
         path: its exported ONNX file.
         images: BGR ``(H, W, 3)`` arrays of one size (default: a synthetic 120x160 scene).
         white_level: full scale of ``images``.
-        features: ``(N, 10)`` features (default: 32 random rows).
+        features: ``(N, F)`` features (default: 32 random rows).
     """
     if images is None:
         rng = np.random.default_rng(0)
@@ -40,7 +40,8 @@ def parity_report(perception, path: str | os.PathLike, images: list[np.ndarray] 
         img[:, 70:90] = (150, 128, 115)
         images = [np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)]
     if features is None:
-        features = np.random.default_rng(1).normal(size=(32, 10)).astype(np.float32)
+        width = 10 + bool(getattr(perception, "pixel_score", False))
+        features = np.random.default_rng(1).normal(size=(32, width)).astype(np.float32)
     batch = np.stack([im.astype(np.float32) for im in images])
     wl = np.array([white_level], np.float32)
     sess = make_session(path)
@@ -50,4 +51,6 @@ def parity_report(perception, path: str | os.PathLike, images: list[np.ndarray] 
     report = {name: int((a != b.numpy()).sum()) for name, a, b in zip(PIXEL_OUTPUTS, out, ref)}
     report["pixels"] = int(batch.shape[0] * batch.shape[1] * batch.shape[2])
     report["scores_max_abs_diff"] = float(np.abs(out[-1] - ref[-1].numpy()).max()) if len(features) else 0.0
+    if getattr(perception, "pixel_score", False):  # the float pole_prob output, just before scores
+        report["pole_prob_max_abs_diff"] = float(np.abs(out[-2] - ref[-2].numpy()).max())
     return report

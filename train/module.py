@@ -184,7 +184,7 @@ class PoleLitModule(L.LightningModule):
         with torch.no_grad():
             hard = self.net.pixel_forward(image, hard=True)["segment_mask"] * valid
         labels, k = self.net.label_segments(hard)
-        feats, seg_valid = self.net.segment_features(soft, labels, k)
+        feats, seg_valid = self.net.segment_features(soft, labels, k, out.get("pole_prob"))
         return feats, seg_valid, (labels, out)
 
     def _step(self, batch: dict, stage: str):

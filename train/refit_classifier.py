@@ -6,6 +6,11 @@ so they can be computed once (the hard segments of every training image, both vi
 the runtime sees them) and the MLP refit on them in seconds for thousands of steps; the decision
 threshold is then chosen on the validation split (by source) for the best segment F1.
 
+With a per-pixel front end (PixelNet), its hard threshold is chosen first, on the validation split:
+the logit threshold (of a grid) under which the most labelled poles come out as one segment of their
+own (a segment whose box has IoU >= 0.5 with the pole's box). Class-balanced training leaves the
+logits biased towards "pole", so 0 lets the pole leak into same-coloured walls beside it.
+
     python -m polenet.train.refit_classifier RUN/checkpoints/last.ckpt --data DATASET --out refit.ckpt
 
 The output is a checkpoint in the training format (``state_dict`` with ``net.``, ``polenet``), so
@@ -33,7 +38,7 @@ def _segments(net, loader) -> tuple[torch.Tensor, torch.Tensor]:
         out = net.pixel_forward(image, hard=True)
         hard = out["segment_mask"] * valid
         labels, k = net.label_segments(hard)
-        f, ok = net.segment_features(hard, labels, k)
+        f, ok = net.segment_features(hard, labels, k, out.get("pole_prob"))
         onehot = F.one_hot(labels.clamp_min(0), k + 1)[..., 1:].to(image.dtype)
         area = onehot.sum((1, 2))
         on_pole = (onehot * batch["pole_mask"][:, 0, :, :, None]).sum((1, 2))
@@ -42,8 +47,69 @@ def _segments(net, loader) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat(feats), torch.cat(targets)
 
 
+PIXEL_THRESHOLDS = tuple(x / 4 for x in range(-4, 17))  # logits -1 .. 4
+
+
+def _boxes(labels, k: int) -> list[list[int]]:
+    """Boxes ``[x0, y0, x1, y1]`` (exclusive) of labels ``1..k`` present in an ``(H, W)`` label array."""
+    import numpy as np
+
+    out = []
+    for s in range(1, k + 1):
+        ys, xs = np.nonzero(labels == s)
+        if len(xs):
+            out.append([int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1])
+    return out
+
+
+@torch.no_grad()
+def pixel_threshold_recall(net, loader, thresholds=PIXEL_THRESHOLDS) -> dict[float, tuple[int, int]]:
+    """For each PixelNet logit threshold: (poles with a segment of box IoU >= 0.5, poles) over ``loader``."""
+    import numpy as np
+
+    from polenet.evaluate.matching import box_iou
+    from polenet.perception.hsv import hsv_planes
+
+    hits = {float(t): 0 for t in thresholds}
+    total = 0
+    for batch in loader:
+        image, valid = batch["image"], batch["valid"]
+        out = net.pixel_forward(image, hard=True)
+        box = net.colour(hsv_planes(image), hard=True)
+        logit = net.pixelnet(image)
+        keep = box * (1.0 - out["edges"]) * valid
+        for b in range(image.shape[0]):
+            inst = batch["instances"][b, 0].numpy()
+            gts = []
+            for i in np.unique(inst[inst > 0]):
+                ys, xs = np.nonzero(inst == i)
+                gts.append([int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1])
+            total += len(gts)
+            if not gts:
+                continue
+            for t in hits:
+                seg = keep[b:b + 1] * (logit[b:b + 1] > t).to(keep.dtype)
+                labels, k = net.label_segments(seg)
+                boxes = _boxes(labels[0].numpy(), k)
+                hits[t] += sum(max([box_iou(g, bb) for bb in boxes] or [0.0]) >= 0.5 for g in gts)
+    return {t: (h, total) for t, h in hits.items()}
+
+
+def choose_pixel_threshold(recall: dict[float, tuple[int, int]]) -> float:
+    """The threshold of most recalled poles, on the counts smoothed over 3 neighbouring grid values
+    (a validation split holds tens of poles: one pole more or less is noise); ties: the lowest."""
+    ts = sorted(recall)
+    if not ts:
+        return 0.0
+    h = [recall[t][0] for t in ts]
+    smooth = [sum(h[max(0, i - 1):i + 2]) / len(h[max(0, i - 1):i + 2]) for i in range(len(h))]
+    best = max(smooth)
+    return ts[next(i for i, v in enumerate(smooth) if v == best)]
+
+
 def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr: float = 0.01,
-                     pos_weight: float = 2.0, val_fraction: float = 0.2, seed: int = 0) -> dict:
+                     pos_weight: float = 2.0, val_fraction: float = 0.2, seed: int = 0,
+                     calibrate_pixels: bool = True, pixel_score: bool | None = None) -> dict:
     """Refit the MLP of ``checkpoint`` on ``data``; write ``out``. Returns the figures (counts, F1)."""
     from polenet.train.datamodule import PoleDataModule
 
@@ -56,9 +122,30 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
     net, _ = load_perception(checkpoint)
     max_side = ckpt.get("polenet", {}).get("max_side")
     torch.manual_seed(seed)
+    if pixel_score is not None and pixel_score != net.pixel_score:
+        if pixel_score and net.pixelnet is None:
+            raise InputError(checkpoint, "the pixel_score feature needs a model with a PixelNet front end")
+        from polenet.perception.model import PolePerception
+
+        cfg = net.config()
+        cfg["classifier"]["pixel_score"] = bool(pixel_score)
+        new = PolePerception.from_config(cfg)  # a fresh MLP of the new width; the front end carried over
+        state = {k: v for k, v in net.state_dict().items() if not k.startswith("classifier.")}
+        new.load_state_dict(state, strict=False)
+        net = new.eval()
     dm = PoleDataModule(data=data, max_side=max_side, crop_width=None, batch_size=4, val_fraction=val_fraction,
                         seed=seed)
     dm.setup()
+    pixel = {}
+    if calibrate_pixels and net.pixelnet is not None:
+        recall = pixel_threshold_recall(net, dm.val_dataloader())
+        before = net.pixelnet.threshold
+        net.pixelnet.threshold = choose_pixel_threshold(recall)
+        pixel = {"pixel_threshold": net.pixelnet.threshold, "pixel_threshold_before": before,
+                 "val_poles_one_segment": {str(t): h for t, (h, _) in recall.items()},
+                 "val_pole_instances": next(iter(recall.values()))[1] if recall else 0}
+        log.info("PixelNet threshold %.2f -> %.2f (validation poles as one segment: %s of %d)", before,
+                 net.pixelnet.threshold, recall.get(net.pixelnet.threshold, (0, 0))[0], pixel["val_pole_instances"])
     xs, ys = _segments(net, dm.train_dataloader())
     xv, yv = _segments(net, dm.val_dataloader())
     log.info("segments: %d train (%d poles), %d val (%d poles)", len(ys), int(ys.sum()), len(yv), int(yv.sum()))
@@ -90,13 +177,14 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
     ckpt["state_dict"] = {f"net.{k}": v for k, v in net.state_dict().items()}
     extra = dict(ckpt.get("polenet", {}))
     extra.update(net_config=net.config(), threshold=float(best[0]),
-                 refit={"steps": steps, "train_segments": len(ys), "val_segments": len(yv), "val_f1": best[1]})
+                 refit={"steps": steps, "pixel_score": net.pixel_score, "train_segments": len(ys), "val_segments": len(yv), "val_f1": best[1],
+                        **{k: v for k, v in pixel.items() if k != "val_poles_one_segment"}})
     ckpt["polenet"] = extra
     with atomic_path(out, suffix=".ckpt") as tmp:
         torch.save(ckpt, tmp)
-    figures = {"train_loss": float(loss), "threshold": best[0], "val_segment_f1": best[1],
+    figures = {"train_loss": float(loss.detach()), "threshold": best[0], "val_segment_f1": best[1],
                "train_segments": len(ys), "train_poles": int(ys.sum()), "val_segments": len(yv),
-               "val_poles": int(yv.sum())}
+               "val_poles": int(yv.sum()), **pixel}
     log.info("refit: %s", figures)
     return figures
 
@@ -107,10 +195,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--pixel-score", action=argparse.BooleanOptionalAction, default=None,
+                   help="give the MLP the mean PixelNet probability of each segment as an 11th feature "
+                        "(a fresh MLP is fitted); default: as the checkpoint")
+    p.add_argument("--no-pixel-threshold", action="store_true",
+                   help="keep the PixelNet threshold of the checkpoint (default: choose it on validation)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        print(refit_classifier(args.checkpoint, args.data, args.out, steps=args.steps))
+        print(refit_classifier(args.checkpoint, args.data, args.out, steps=args.steps,
+                               calibrate_pixels=not args.no_pixel_threshold, pixel_score=args.pixel_score))
     except InputError as exc:
         print(f"polenet: error: {exc}")
         return 2

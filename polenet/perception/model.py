@@ -35,6 +35,7 @@ from polenet.perception.moments import segment_features as _segment_features
 from polenet.perception.pixelnet import PixelNet
 from polenet.perception.segments import label_segments as _label_segments
 from polenet.perception.segments import segment_mask as _segment_mask
+from polenet.runtime.features import N_FEATURES
 
 __all__ = ["PolePerception", "DEFAULT_CONFIG", "circular_mean_std", "SEED_2014_HUE_MEAN", "SEED_2014_HUE_SIGMA"]
 
@@ -57,7 +58,9 @@ DEFAULT_CONFIG: dict = {
     # optional learned per-pixel colour/texture front end (polenet.perception.pixelnet.PixelNet): its
     # pole probability multiplies the colour window; None keeps the seeds' colour box alone
     "pixelnet": None,
-    "classifier": {"hidden": 10},
+    # pixel_score: an 11th classifier feature, the mean PixelNet probability over the segment (needs
+    # a pixelnet); the exported graph then also outputs ``pole_prob``
+    "classifier": {"hidden": 10, "pixel_score": False},
     "decision_threshold": 0.5,
 }
 
@@ -100,10 +103,13 @@ class PolePerception(nn.Module):
         self.colour = ColourWindow(**cfg["colour"])
         self.edges = SoftEdges(**cfg["edges"])
         self.lines = LineStage(**cfg["lines"])
-        self.classifier = PoleClassifier(hidden=cfg["classifier"]["hidden"])
         if cfg["pixelnet"] is not None and not isinstance(cfg["pixelnet"], dict):
             raise ValueError(f"perception config 'pixelnet' must be a mapping or null, got {cfg['pixelnet']!r}")
         self.pixelnet = PixelNet(**cfg["pixelnet"]) if cfg["pixelnet"] is not None else None
+        self.pixel_score = bool(cfg["classifier"]["pixel_score"])
+        if self.pixel_score and self.pixelnet is None:
+            raise ValueError("perception config classifier.pixel_score needs a pixelnet (the probability it averages)")
+        self.classifier = PoleClassifier(n_features=N_FEATURES + self.pixel_score, hidden=cfg["classifier"]["hidden"])
         self.top_k = int(cfg["segments"]["top_k"])
         self.min_area = int(cfg["segments"]["min_area"])
         self.register_buffer("decision_threshold", torch.tensor(float(cfg["decision_threshold"])))
@@ -122,6 +128,8 @@ class PolePerception(nn.Module):
         cfg["edges"]["edge_high"] = float(self.edges.edge_high.detach())
         cfg["lines"]["line_threshold"] = float(self.lines.line_threshold.detach())
         cfg["decision_threshold"] = float(self.decision_threshold)
+        if self.pixelnet is not None:
+            cfg["pixelnet"] = self.pixelnet.config()
         return cfg
 
     @classmethod
@@ -178,7 +186,9 @@ class PolePerception(nn.Module):
 
         Returns:
             dict of ``(B, 1, H, W)`` maps in [0, 1]: ``colour`` (colour window), ``edges``,
-            ``vlines`` (80..100°), ``hlines`` (-10..10°), ``segment_mask`` (colour AND NOT edges).
+            ``vlines`` (80..100°), ``hlines`` (-10..10°), ``segment_mask`` (colour AND NOT edges);
+            with a PixelNet also ``pole_prob``, its soft probability (in both forms: the
+            ``pixel_score`` feature averages it).
         """
         _check_image(image)
         if hard:  # same values, fewer graph ops (no stack/split, no fmod): the exported path
@@ -188,13 +198,16 @@ class PolePerception(nn.Module):
             hsv = self.hsv(image)
             value = hsv[:, 2:3]
         colour = self.colour(hsv, hard=hard)
+        extra = {}
         if self.pixelnet is not None:  # learned front end: colour box AND per-pixel pole probability
             logit = self.pixelnet(image)
-            colour = colour * ((logit > 0).to(colour.dtype) if hard else torch.sigmoid(logit))
+            colour = colour * self.pixelnet.probability(logit, hard=hard)
+            if self.pixel_score or not hard:
+                extra["pole_prob"] = self.pixelnet.probability(logit, hard=False)
         edges = self.edges(value, hard=hard)
         vlines, hlines = self.lines(edges, hard=hard)
         return {"colour": colour, "edges": edges, "vlines": vlines, "hlines": hlines,
-                "segment_mask": _segment_mask(colour, edges)}
+                "segment_mask": _segment_mask(colour, edges), **extra}
 
     def label_segments(self, hard_mask: torch.Tensor, top_k: int | None = None) -> tuple[torch.Tensor, int]:
         """Top-K 8-connected components of the hard segment mask (OpenCV; no gradient).
@@ -207,9 +220,17 @@ class PolePerception(nn.Module):
         """
         return _label_segments(hard_mask, self.top_k if top_k is None else int(top_k), self.min_area)
 
-    def segment_features(self, soft_mask: torch.Tensor, labels: torch.Tensor, k: int
-                         ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B, K, 10)`` features from the soft mask inside each label, and ``valid`` ``(B, K)`` bool."""
+    def segment_features(self, soft_mask: torch.Tensor, labels: torch.Tensor, k: int,
+                         pole_prob: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, K, F)`` features from the soft mask inside each label, and ``valid`` ``(B, K)`` bool.
+
+        ``pole_prob`` (``pixel_forward``'s map of that name) is required, and used, when the classifier
+        takes the ``pixel_score`` feature (F = 11); otherwise F = 10 and it is ignored.
+        """
+        if self.pixel_score:
+            if pole_prob is None:
+                raise ValueError("this model's classifier takes the pixel_score feature: pass pole_prob")
+            return _segment_features(soft_mask, labels, k, pole_prob)
         return _segment_features(soft_mask, labels, k)
 
     def classify(self, features: torch.Tensor) -> torch.Tensor:
@@ -223,5 +244,5 @@ class PolePerception(nn.Module):
         with torch.no_grad():
             hard = self.pixel_forward(image, hard=True)["segment_mask"]
         labels, k = self.label_segments(hard)
-        feats, valid = self.segment_features(px["segment_mask"], labels, k)
+        feats, valid = self.segment_features(px["segment_mask"], labels, k, px.get("pole_prob"))
         return {**px, "labels": labels, "features": feats, "valid": valid, "scores": self.classify(feats)}

@@ -84,17 +84,20 @@ def hu_invariants(mom: dict[str, torch.Tensor]) -> torch.Tensor:
     return torch.stack([h1, h2, h3, h4, h5, h6, h7], dim=-1)
 
 
-def segment_features(mask: torch.Tensor, labels: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+def segment_features(mask: torch.Tensor, labels: torch.Tensor, k: int, pole_prob: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """MLP input features of segments ``1..k`` (layout in :mod:`polenet.runtime.features`).
 
     Args:
         mask: ``(B, 1, H, W)`` float in [0, 1], the (soft) segment mask.
         labels: ``(B, H, W)`` int64 from :func:`polenet.perception.segments.label_segments`.
         k: number of segment slots.
+        pole_prob: ``(B, 1, H, W)`` per-pixel pole probability (PixelNet): adds the 11th feature, its
+            mean over each labelled segment's pixels (differentiable in ``pole_prob``).
 
     Returns:
-        ``features`` ``(B, k, 10)`` in ``mask``'s dtype (zeros in empty slots) and ``valid``
-        ``(B, k)`` bool (the slot holds a labelled segment).
+        ``features`` ``(B, k, 10)`` (``(B, k, 11)`` with ``pole_prob``) in ``mask``'s dtype (zeros in
+        empty slots) and ``valid`` ``(B, k)`` bool (the slot holds a labelled segment).
     """
     h, w = labels.shape[-2], labels.shape[-1]
     mom = segment_moments(mask, labels, k)
@@ -111,13 +114,21 @@ def segment_features(mask: torch.Tensor, labels: torch.Tensor, k: int) -> tuple[
     counts = torch.zeros(b_, k + 1, dtype=torch.int64, device=labels.device)
     counts = counts.scatter_add(1, labels.reshape(b_, hw).clamp(0, k), torch.ones_like(labels.reshape(b_, hw)))
     valid = counts[:, 1:] > 0  # (B, k)
+    if pole_prob is not None:
+        if pole_prob.shape != mask.shape:
+            raise ValueError(f"pole_prob is {tuple(pole_prob.shape)}, mask is {tuple(mask.shape)}")
+        sums = torch.zeros(b_, k + 1, dtype=pole_prob.dtype, device=labels.device)
+        sums = sums.scatter_add(1, labels.reshape(b_, hw).clamp(0, k), pole_prob.reshape(b_, hw))
+        score = sums[:, 1:] / counts[:, 1:].clamp_min(1).to(pole_prob.dtype)
+        feats = torch.cat([feats, score.to(feats.dtype)[..., None]], -1)
     feats = torch.where(valid[..., None], feats, torch.zeros_like(feats))
-    assert feats.shape[-1] == N_FEATURES
+    assert feats.shape[-1] == N_FEATURES + (pole_prob is not None)
     return feats.to(mask.dtype), valid
 
 
 class SegmentFeatures(nn.Module):
     """Module form of :func:`segment_features` (no parameters)."""
 
-    def forward(self, mask: torch.Tensor, labels: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-        return segment_features(mask, labels, k)
+    def forward(self, mask: torch.Tensor, labels: torch.Tensor, k: int, pole_prob: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        return segment_features(mask, labels, k, pole_prob)

@@ -40,15 +40,21 @@ class PixelNet(nn.Module):
         dilations: dilation of each 3x3 layer (receptive field ``1 + 2 * sum(dilations)``).
         stride: the network runs on an image downscaled by this factor (average pooling) and its
             logits are upsampled back (bilinear): 2 cuts the cost by 4 for thin-but-long poles.
+        threshold: the logit above which a pixel is "pole" in the hard form (the soft form is
+            ``sigmoid(logit - threshold)``). Training with class-balanced BCE biases the logits towards
+            "pole"; the second stage (:mod:`polenet.train.refit_classifier`) picks this threshold on the
+            validation split, for the most poles that come out as one segment of their own.
     """
 
-    def __init__(self, channels: int = 12, dilations: tuple[int, ...] = (1, 2, 4, 8, 16), stride: int = 2):
+    def __init__(self, channels: int = 12, dilations: tuple[int, ...] = (1, 2, 4, 8, 16), stride: int = 2,
+                 threshold: float = 0.0):
         super().__init__()
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")
         self.stride = int(stride)
         self.dilations = tuple(int(d) for d in dilations)
         self.channels = int(channels)
+        self.threshold = float(threshold)
         layers: list[nn.Module] = []
         cin = 5
         for d in self.dilations:
@@ -60,7 +66,15 @@ class PixelNet(nn.Module):
             self.body[-1].bias.fill_(-1.0)
 
     def config(self) -> dict:
-        return {"channels": self.channels, "dilations": list(self.dilations), "stride": self.stride}
+        return {"channels": self.channels, "dilations": list(self.dilations), "stride": self.stride,
+                "threshold": self.threshold}
+
+    def probability(self, logit: torch.Tensor, hard: bool = False) -> torch.Tensor:
+        """Pole probability from :meth:`forward`'s logits: ``logit > threshold`` (hard, 0/1) or
+        ``sigmoid(logit - threshold)`` (soft)."""
+        if hard:
+            return (logit > self.threshold).to(logit.dtype)
+        return torch.sigmoid(logit - self.threshold) if self.threshold else torch.sigmoid(logit)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """Per-pixel pole logits.

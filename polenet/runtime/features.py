@@ -11,18 +11,22 @@ Features per segment, ``F = 10``, in this order:
     7    ``log(area / (H * W))``, area in pixels;
     8-9  ``cos 2θ, sin 2θ`` of the segment's major axis, from the central moments
          (``(mu20 - mu02) / r``, ``2 mu11 / r``, no atan2: a vertical pole has cos 2θ = -1, sin 2θ = 0).
+    10   (models with ``classifier.pixel_score``, ``F = 11``) ``pixel_score``: the mean PixelNet pole
+         probability over the segment's pixels (the graph's ``pole_prob`` output). Shape alone cannot
+         tell a pole from a same-coloured strip of wall; how sure the per-pixel network was can.
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-__all__ = ["HU_SCALES", "N_FEATURES", "FEATURE_NAMES", "label_top_k", "hu_features", "segment_features",
-           "run_perception"]
+__all__ = ["HU_SCALES", "N_FEATURES", "FEATURE_NAMES", "PIXEL_SCORE", "label_top_k", "hu_features",
+           "segment_features", "run_perception"]
 
 HU_SCALES = np.array([1e-3, 1e-5, 1e-6, 1e-6, 1e-11, 1e-8, 1e-11])
 N_FEATURES = 10
 FEATURE_NAMES = ("hu1", "hu2", "hu3", "hu4", "hu5", "hu6", "hu7", "log_area", "cos2theta", "sin2theta")
+PIXEL_SCORE = "pixel_score"  # the optional 11th feature
 ORIENTATION_EPS = 1e-9  # floor of r (dimensionless, normalised central moments)
 
 
@@ -62,8 +66,8 @@ def hu_features(m: dict, image_area: float) -> np.ndarray:
     return out
 
 
-def segment_features(labels: np.ndarray, k: int, stats: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def segment_features(labels: np.ndarray, k: int, stats: np.ndarray | None = None,
+                     pole_prob: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Features of segments ``1..k`` of a label image.
 
     Args:
@@ -71,29 +75,37 @@ def segment_features(labels: np.ndarray, k: int, stats: np.ndarray | None = None
         k: number of slots.
         stats: the ``stats`` of :func:`label_top_k` (bounding boxes: each segment's moments are taken
             on its box only, which is faster); ``None`` finds the boxes.
+        pole_prob: ``(H, W)`` float per-pixel pole probability (the model's ``pole_prob`` output): adds
+            the 11th feature, its mean over each segment.
 
     Returns:
-        ``features`` ``(k, 10)`` float32 (zeros in empty slots) and ``valid`` ``(k,)`` bool.
+        ``features`` ``(k, 10)`` (``(k, 11)`` with ``pole_prob``) float32, zeros in empty slots, and
+        ``valid`` ``(k,)`` bool.
     """
     if labels.ndim != 2:
         raise ValueError(f"labels must be (H, W), got shape {labels.shape}")
+    if pole_prob is not None and pole_prob.shape != labels.shape:
+        raise ValueError(f"pole_prob is {pole_prob.shape}, labels are {labels.shape}")
     h, w = labels.shape
-    feats = np.zeros((k, N_FEATURES), np.float64)
+    feats = np.zeros((k, N_FEATURES + (pole_prob is not None)), np.float64)
     valid = np.zeros(k, bool)
     for i in range(k):
         if stats is not None:
             if i >= len(stats):
                 break
             x, y, bw, bh = (int(v) for v in stats[i, :4])
-            crop = (labels[y:y + bh, x:x + bw] == (i + 1)).astype(np.uint8)
         else:
             seg = labels == (i + 1)
             if not seg.any():
                 continue
             ys, xs = np.nonzero(seg.any(1))[0], np.nonzero(seg.any(0))[0]
-            crop = seg[ys[0]:ys[-1] + 1, xs[0]:xs[-1] + 1].astype(np.uint8)
+            x, y, bw, bh = int(xs[0]), int(ys[0]), int(xs[-1] - xs[0] + 1), int(ys[-1] - ys[0] + 1)
+        crop = (labels[y:y + bh, x:x + bw] == (i + 1)).astype(np.uint8)
         # moments of the bounding-box crop: Hu, area and orientation are translation-invariant
-        feats[i] = hu_features(cv2.moments(crop, binaryImage=True), float(h * w))
+        feats[i, :N_FEATURES] = hu_features(cv2.moments(crop, binaryImage=True), float(h * w))
+        if pole_prob is not None:
+            inside = crop.astype(bool)
+            feats[i, N_FEATURES] = float(pole_prob[y:y + bh, x:x + bw][inside].astype(np.float64).mean())
         valid[i] = True
     return feats.astype(np.float32), valid
 
@@ -111,9 +123,15 @@ def run_perception(session, images_bgr: list[np.ndarray], white_level: float, to
     Returns:
         per image a dict: the five ``(H, W)`` uint8 maps (``segment_mask``, ``colour_mask``, ``edges``,
         ``vlines``, ``hlines``), ``labels`` ``(H, W)`` int32, ``stats`` ``(n, 5)``, ``features``
-        ``(n, 10)`` float32 and ``scores`` ``(n,)`` float32 of the ``n`` kept segments.
+        ``(n, F)`` float32 (F = 10, or 11 with the model's ``pole_prob`` output, also returned) and
+        ``scores`` ``(n,)`` float32 of the ``n`` kept segments.
     """
     names = ("segment_mask", "colour_mask", "edges", "vlines", "hlines")
+    width = next((i.shape[1] for i in session.get_inputs() if i.name == "features"), N_FEATURES)
+    n_features = int(width) if isinstance(width, int) else N_FEATURES
+    with_prob = n_features == N_FEATURES + 1
+    if with_prob:
+        names = names + ("pole_prob",)
     if not images_bgr:
         raise ValueError("no images given")
     shapes = {im.shape for im in images_bgr}
@@ -122,16 +140,16 @@ def run_perception(session, images_bgr: list[np.ndarray], white_level: float, to
     batch = np.stack([im.astype(np.float32) for im in images_bgr])  # (B, H, W, 3)
     wl = np.array([white_level], np.float32)
     maps = session.run(list(names), {"image": batch, "white_level": wl,
-                                     "features": np.zeros((0, N_FEATURES), np.float32)})
+                                     "features": np.zeros((0, n_features), np.float32)})
     results, all_feats = [], []
     for b in range(len(images_bgr)):
         item = {n: m[b] for n, m in zip(names, maps)}
         labels, stats = label_top_k(item["segment_mask"], top_k, min_area)
-        feats, _ = segment_features(labels, len(stats), stats)
+        feats, _ = segment_features(labels, len(stats), stats, item.get("pole_prob"))
         item.update(labels=labels, stats=stats, features=feats)
         results.append(item)
         all_feats.append(feats)
-    feats = np.concatenate(all_feats) if all_feats else np.zeros((0, N_FEATURES), np.float32)
+    feats = np.concatenate(all_feats) if all_feats else np.zeros((0, n_features), np.float32)
     scores = session.run(["scores"], {"image": np.zeros((1, 8, 8, 3), np.float32), "white_level": wl,
                                       "features": feats})[0] if len(feats) else np.zeros(0, np.float32)
     start = 0

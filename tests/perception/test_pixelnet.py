@@ -66,3 +66,85 @@ def test_onnx_parity_with_front_end(tmp_path):
     # hard masks: a pixel may flip only where the logit is within float error of 0
     assert report["colour_mask"] <= report["pixels"] * 1e-3, report
     assert report["scores_max_abs_diff"] < 1e-4
+
+
+# -- the PixelNet threshold and the pixel_score feature ----------------------------------------------
+def test_threshold_moves_the_hard_and_soft_forms_together():
+    net = PolePerception.from_config({"pixelnet": PIXELNET})
+    x = torch.rand(1, 3, 40, 56)
+    with torch.no_grad():
+        logit = net.pixelnet(x)
+    net.pixelnet.threshold = float(logit.median())
+    hard = net.pixelnet.probability(logit, hard=True)
+    assert abs(float(hard.mean()) - 0.5) < 0.05  # half the pixels above their median
+    soft = net.pixelnet.probability(logit)
+    assert torch.equal(soft > 0.5, hard > 0.5)
+    rebuilt = PolePerception.from_config(net.config())  # the threshold is part of the config
+    assert rebuilt.pixelnet.threshold == net.pixelnet.threshold
+
+
+def test_pixel_score_is_the_mean_probability_inside_each_segment():
+    torch.manual_seed(0)
+    net = PolePerception.from_config({"pixelnet": PIXELNET, "classifier": {"pixel_score": True},
+                                      "segments": {"min_area": 5}})
+    assert net.classifier.n_features == 11
+    x = torch.rand(1, 3, 48, 64)
+    px = net.pixel_forward(x, hard=True)
+    assert "pole_prob" in px
+    mask = torch.zeros(1, 1, 48, 64)
+    mask[..., 5:40, 10:20] = 1
+    mask[..., 10:20, 40:60] = 1
+    labels, k = net.label_segments(mask)
+    feats, valid = net.segment_features(mask, labels, k, px["pole_prob"])
+    assert feats.shape == (1, k, 11) and int(valid.sum()) == 2
+    for s in (1, 2):
+        inside = labels[0] == s
+        assert float(feats[0, s - 1, 10]) == pytest.approx(float(px["pole_prob"][0, 0][inside].mean()), abs=1e-6)
+    with pytest.raises(ValueError, match="pole_prob"):
+        net.segment_features(mask, labels, k)
+    # gradients reach the PixelNet through the feature
+    soft = net.pixel_forward(x)
+    f, _ = net.segment_features(mask, labels, k, soft["pole_prob"])
+    f[..., 10].sum().backward()
+    assert net.pixelnet.body[0].weight.grad.abs().sum() > 0
+
+
+def test_pixel_score_needs_a_pixelnet():
+    with pytest.raises(ValueError, match="pixel_score"):
+        PolePerception.from_config({"classifier": {"pixel_score": True}})
+
+
+def test_onnx_pixel_score_model_runs_in_the_runtime(tmp_path):
+    """Exported with pole_prob: the runtime's 11 features equal torch's, the scores the MLP's."""
+    pytest.importorskip("onnx")
+    import onnxruntime as ort
+
+    from polenet.export.onnx_export import export_model
+    from polenet.export.parity import parity_report
+    from polenet.runtime.features import run_perception
+    from polenet.runtime.model import OnnxModel
+
+    skdata = pytest.importorskip("skimage.data")
+    torch.manual_seed(0)
+    net = PolePerception.from_config({"pixelnet": PIXELNET, "classifier": {"pixel_score": True},
+                                      "colour": {"hue_low": 0.0, "hue_high": 6.28}, "segments": {"min_area": 10}})
+    with torch.no_grad():
+        net.pixelnet.body[-1].bias.fill_(0.5)
+    net.eval()
+    path = export_model(net, tmp_path / "m.onnx")
+    model = OnnxModel.load(path)
+    assert model.metadata["feature_names"][-1] == "pixel_score" and "pole_prob" in model.output_names()
+    img = np.ascontiguousarray(skdata.astronaut()[::4, ::4, ::-1])
+    report = parity_report(net, path, images=[img])
+    assert report["pole_prob_max_abs_diff"] < 1e-4 and report["scores_max_abs_diff"] < 1e-4
+    out = run_perception(model.session, [img], 255.0, net.top_k, net.min_area)[0]
+    assert out["features"].shape[1] == 11 and len(out["features"]) > 0
+    rgb = torch.from_numpy(img[..., ::-1].astype(np.float32) / 255).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        px = net.pixel_forward(rgb, hard=True)
+        labels = torch.from_numpy(out["labels"].astype(np.int64))[None]
+        ref, valid = net.segment_features(px["segment_mask"], labels, len(out["stats"]), px["pole_prob"])
+        scores = net.classify(ref[valid])
+    np.testing.assert_allclose(out["features"][:, 10], ref[valid][:, 10].numpy(), atol=1e-4)
+    np.testing.assert_allclose(out["scores"], scores.numpy(), atol=1e-3)
+    assert isinstance(model.session, ort.InferenceSession)
