@@ -10,6 +10,8 @@ model:
         edges: {edge_low: 0.06, edge_high: 0.12, steps: 2}
         # the learned per-pixel colour/texture front end (receptive field 123 px at full size)
         pixelnet: {channels: 12, dilations: [1, 2, 4, 8, 16], stride: 2}
+        # the MLP also sees the mean PixelNet probability of each segment (an 11th feature)
+        classifier: {hidden: 10, pixel_score: true}
   init: statistical
   learn_bounds: true
   learn_classifier: true

@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
                            refine_intrinsics=not args.fix_intrinsics, min_pairs=args.min_pairs)
     res.rig.save(args.out)
     rig = res.rig
-    total = len(res.used_pairs) + len(res.missing_pairs)
+    total = len(res.used_pairs) + len(res.missing_pairs) + len(res.unreadable_pairs)
     print(f"pairs used: {len(res.used_pairs)} of {total}")
     print(f"RMS reprojection error: {res.rms:.4f} px")
     print(f"mean epipolar error: {res.epipolar_error:.4f} px")
@@ -74,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
         print("board not found in: (none)")
     if res.unpaired:
         print("images without a partner: " + ", ".join(res.unpaired))
+    for problem in res.unreadable:
+        print(f"unreadable, pair skipped: {problem}")
     print(f"focal length: left {rig.K1[0, 0]:.2f} x {rig.K1[1, 1]:.2f} px, "
           f"right {rig.K2[0, 0]:.2f} x {rig.K2[1, 1]:.2f} px")
     print(f"baseline: {rig.baseline:.6g} (unit of --square)")

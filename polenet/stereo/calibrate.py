@@ -47,6 +47,9 @@ class CalibrationResult:
         epipolar_error: mean distance of the right corners to the epipolar lines of the left ones,
             undistorted pixels.
         unpaired: image files with no partner (``left05.png`` without ``right05.png``).
+        unreadable: ``"file: problem"`` for each image that could not be read; its pair was skipped,
+            like a pair without the board.
+        unreadable_pairs: the names of those skipped pairs.
     """
 
     rig: StereoRig
@@ -56,6 +59,8 @@ class CalibrationResult:
     used_pairs: list[str]
     epipolar_error: float = float("nan")
     unpaired: list[str] = field(default_factory=list)
+    unreadable: list[str] = field(default_factory=list)
+    unreadable_pairs: list[str] = field(default_factory=list)
 
 
 def find_image_pairs(folder: str | os.PathLike) -> tuple[list[tuple[str, Path, Path]], list[str]]:
@@ -86,22 +91,33 @@ def find_image_pairs(folder: str | os.PathLike) -> tuple[list[tuple[str, Path, P
 
 
 def detect_pairs(pairs: list[tuple[str, Path, Path]], pattern: tuple[int, int]):
-    """Corners of every pair; ``(found, missing, image_size)``.
+    """Corners of every pair; ``(found, missing, image_size, unreadable)``.
 
     ``found`` is a list of ``(name, left_corners, right_corners)`` ((M, 2) float32 each), ``missing``
-    the names where the board was not found in both images.
+    the names where the board was not found in both images, ``unreadable`` the ``InputError`` of
+    each image that could not be read (its pair is skipped: one bad file among many shots must not
+    lose the calibration).
 
     Raises:
-        InputError: an image that cannot be read, or images of different sizes.
+        InputError: images of different sizes.
     """
     from polenet.imageio import read_image, to_gray_u8
 
-    found, missing = [], []
+    found, missing, unreadable = [], [], []
     size = None
     for name, lp, rp in pairs:
         corners = []
+        grays = []
         for p in (lp, rp):
-            gray = to_gray_u8(read_image(p))
+            try:
+                grays.append(to_gray_u8(read_image(p)))
+            except InputError as exc:
+                log.warning("pair %s skipped: %s", name, exc)
+                exc.pair = name
+                unreadable.append(exc)
+        if len(grays) < 2:
+            continue
+        for p, gray in zip((lp, rp), grays):
             if size is None:
                 size = (gray.shape[1], gray.shape[0])
             elif (gray.shape[1], gray.shape[0]) != size:
@@ -118,7 +134,7 @@ def detect_pairs(pairs: list[tuple[str, Path, Path]], pattern: tuple[int, int]):
         if np.dot(cl[-1] - cl[0], cr[-1] - cr[0]) < 0:
             cr = cr[::-1].copy()
         found.append((name, cl, cr))
-    return found, missing, size
+    return found, missing, size, unreadable
 
 
 def epipolar_distance(rig: StereoRig, left_uv: np.ndarray, right_uv: np.ndarray) -> np.ndarray:
@@ -178,8 +194,9 @@ def calibrate_stereo(folder: str | os.PathLike, pattern: tuple[int, int] = (9, 6
         the :class:`CalibrationResult`.
 
     Raises:
-        InputError: no pairs in the folder, an unreadable image, images of different sizes, or fewer
-            than ``min_pairs`` pairs with the board found.
+        InputError: no pairs in the folder, images of different sizes, or fewer than ``min_pairs``
+            pairs with the board found (unreadable images skip their pair; all unreadable: the first
+            one's error).
     """
     if not (np.isfinite(square) and square > 0):
         raise ValueError(f"square must be a positive size, got {square}")
@@ -187,10 +204,13 @@ def calibrate_stereo(folder: str | os.PathLike, pattern: tuple[int, int] = (9, 6
     pairs, unpaired = find_image_pairs(folder)
     if not pairs:
         raise InputError(folder, "no left*/right* image pairs found (e.g. left01.png with right01.png)")
-    found, missing, size = detect_pairs(pairs, pattern)
+    found, missing, size, unreadable = detect_pairs(pairs, pattern)
     if len(found) < min_pairs:
+        if unreadable and not found and not missing:  # nothing readable at all: name the first bad file
+            raise unreadable[0]
+        why = f" ({len(unreadable)} unreadable, first: {unreadable[0]})" if unreadable else ""
         raise InputError(folder, f"the {pattern[0]}x{pattern[1]} board was found in {len(found)} of {len(pairs)} "
-                                 f"pairs; calibration needs at least {min_pairs}")
+                                 f"pairs; calibration needs at least {min_pairs}{why}")
     obj = [board_points(pattern, square)] * len(found)
     left = [c for _, c, _ in found]
     right = [c for _, _, c in found]
@@ -198,4 +218,6 @@ def calibrate_stereo(folder: str | os.PathLike, pattern: tuple[int, int] = (9, 6
     per_pair = {name: float(np.sqrt(np.mean(per_view[i] ** 2))) for i, (name, _, _) in enumerate(found)}
     epi = float(np.mean(epipolar_distance(rig, np.concatenate(left), np.concatenate(right))))
     return CalibrationResult(rig=rig, rms=rms, per_pair_errors=per_pair, missing_pairs=missing,
-                             used_pairs=[n for n, _, _ in found], epipolar_error=epi, unpaired=unpaired)
+                             used_pairs=[n for n, _, _ in found], epipolar_error=epi, unpaired=unpaired,
+                             unreadable=[str(e) for e in unreadable],
+                             unreadable_pairs=sorted({e.pair for e in unreadable}))

@@ -63,6 +63,25 @@ def test_missing_pairs_listed_not_fatal(rendered, tmp_path):
     assert res.unpaired == ["left99.png"]
 
 
+def test_unreadable_image_skips_its_pair(rendered, tmp_path, capsys):
+    """One truncated file among the shots loses that pair only, and says which file and why."""
+    from polenet.cli.main import main
+
+    _, folder = rendered
+    for p in folder.iterdir():
+        (tmp_path / p.name).write_bytes(p.read_bytes())
+    data = (folder / "left05.png").read_bytes()
+    (tmp_path / "left05.png").write_bytes(data[: len(data) // 3])
+    res = calibrate_stereo(tmp_path, (9, 6), 0.025)
+    assert "05" not in res.used_pairs and len(res.used_pairs) == 11 and res.unreadable_pairs == ["05"]
+    assert len(res.unreadable) == 1 and "left05.png" in res.unreadable[0]
+    assert res.rms < 0.3
+    rc = main(["calibrate", str(tmp_path), "--out", str(tmp_path / "calib.yaml")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "pairs used: 11 of 12" in out
+    assert any(line.startswith("unreadable, pair skipped:") and "left05.png" in line for line in out.splitlines())
+
+
 def test_too_few_pairs(rendered, tmp_path):
     _, folder = rendered
     for name in ("left01.png", "right01.png", "left02.png", "right02.png"):
@@ -101,7 +120,8 @@ def test_pairing_by_name(tmp_path):
 def test_opencv_samples_at_least_as_good_as_plain_opencv(shared):
     folder = shared("opencv-stereo-chessboard")
     pairs, _ = find_image_pairs(folder)
-    found, missing, size = detect_pairs(pairs, (9, 6))
+    found, missing, size, unreadable = detect_pairs(pairs, (9, 6))
+    assert unreadable == []
     assert len(found) == 13 and missing == []
     obj = [board_points((9, 6), 1.0)] * len(found)
     L = [f[1] for f in found]
