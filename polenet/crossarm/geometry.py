@@ -363,6 +363,12 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
                        arm_spec.hole_diameter_m, rng_left)
     if left is None:
         return None
+    if not len(left.holes):
+        # a band of horizontal lines without a single bolt hole is a cable, a wire bundle or a
+        # building edge far more often than a cross-arm, and an arm without holes gives the robot
+        # nothing to work on: not reported (the demo scene's cable was reported as an arm)
+        log.info("horizontal band at %s has no bolt hole: not a cross-arm", list(left.bbox))
+        return None
     right = None
     if right_bgr is not None and right_seg is not None and rig is not None:
         hint = None
