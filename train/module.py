@@ -48,12 +48,16 @@ class PoleLitModule(L.LightningModule):
         calibrate_threshold: store with the model the decision threshold that maximises the segment F1
             on the validation images of the last epoch (``threshold`` is used when there are no
             validation segments); ``False`` keeps ``threshold``.
+        lr_schedule: ``constant`` (Adam at ``lr`` / ``lr_bounds`` throughout) or ``cosine`` (both
+            decay to 5 % along a cosine over the run's steps, ``trainer.max_epochs``): with a constant
+            rate the validation F1 of the stereo run swung by 0.2 between epochs.
     """
 
     def __init__(self, net: PolePerception | None = None, init: Init = "config", learn_bounds: bool = True,
                  learn_classifier: bool = True, lr: float = 0.01, lr_bounds: float = 0.005,
                  pixel_weight: float = 1.0, pos_weight: float = 2.0, threshold: float = 0.5,
-                 pretrain_steps: int = 0, pretrain_lr: float = 0.01, calibrate_threshold: bool = True):
+                 pretrain_steps: int = 0, pretrain_lr: float = 0.01, calibrate_threshold: bool = True,
+                 lr_schedule: Literal["constant", "cosine"] = "constant"):
         super().__init__()
         self.save_hyperparameters(ignore=["net"])
         self.net = net if net is not None else PolePerception()
@@ -174,7 +178,15 @@ class PoleLitModule(L.LightningModule):
         groups = [g for g in groups if g["params"]]
         if not groups:  # nothing to learn (the hand-tuned baseline): a no-op optimiser keeps Lightning happy
             groups = [{"params": [torch.nn.Parameter(torch.zeros(1))], "lr": 0.0}]
-        return torch.optim.Adam(groups)
+        opt = torch.optim.Adam(groups)
+        if self.hparams.lr_schedule == "constant":
+            return opt
+        if self.hparams.lr_schedule != "cosine":
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.hparams.lr_schedule!r}")
+        total = max(int(self.trainer.estimated_stepping_batches), 1)
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda step: 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total)))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # ------------------------------------------------------------------ forward
     def _segments(self, image: torch.Tensor, valid: torch.Tensor):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["HU_SCALES", "N_FEATURES", "FEATURE_NAMES", "PIXEL_SCORE", "label_top_k", "hu_features",
+__all__ = ["HU_SCALES", "N_FEATURES", "FEATURE_NAMES", "PIXEL_SCORE", "MAP_OUTPUTS", "label_top_k", "hu_features",
            "segment_features", "run_perception"]
 
 HU_SCALES = np.array([1e-3, 1e-5, 1e-6, 1e-6, 1e-11, 1e-8, 1e-11])
@@ -110,8 +110,11 @@ def segment_features(labels: np.ndarray, k: int, stats: np.ndarray | None = None
     return feats.astype(np.float32), valid
 
 
+MAP_OUTPUTS = ("segment_mask", "colour_mask", "edges", "vlines", "hlines")
+
+
 def run_perception(session, images_bgr: list[np.ndarray], white_level: float, top_k: int = 16,
-                   min_area: int = 50) -> list[dict]:
+                   min_area: int = 50, maps: tuple[str, ...] = MAP_OUTPUTS) -> list[dict]:
     """Run an exported polenet model on images of one size (e.g. a stereo pair, as one batch).
 
     Args:
@@ -119,6 +122,9 @@ def run_perception(session, images_bgr: list[np.ndarray], white_level: float, to
         images_bgr: ``(H, W, 3)`` BGR uint8/uint16 arrays, all of the same size.
         white_level: full scale of the raw values (:func:`polenet.imageio.white_level`).
         top_k, min_area: as in the model's metadata (``top_k``, ``min_area``).
+        maps: the pixel maps to return (``segment_mask`` is always computed). onnxruntime runs only
+            what the requested outputs need: the detector asks for ``("segment_mask",)``, which skips
+            the line stage (about a fifth of the pixel graph) and the other maps' copies.
 
     Returns:
         per image a dict: the five ``(H, W)`` uint8 maps (``segment_mask``, ``colour_mask``, ``edges``,
@@ -126,7 +132,10 @@ def run_perception(session, images_bgr: list[np.ndarray], white_level: float, to
         ``(n, F)`` float32 (F = 10, or 11 with the model's ``pole_prob`` output, also returned) and
         ``scores`` ``(n,)`` float32 of the ``n`` kept segments.
     """
-    names = ("segment_mask", "colour_mask", "edges", "vlines", "hlines")
+    unknown = set(maps) - set(MAP_OUTPUTS)
+    if unknown:
+        raise ValueError(f"unknown map outputs {sorted(unknown)} (known: {', '.join(MAP_OUTPUTS)})")
+    names = ("segment_mask",) + tuple(m for m in maps if m != "segment_mask")
     width = next((i.shape[1] for i in session.get_inputs() if i.name == "features"), N_FEATURES)
     n_features = int(width) if isinstance(width, int) else N_FEATURES
     with_prob = n_features == N_FEATURES + 1
@@ -139,11 +148,11 @@ def run_perception(session, images_bgr: list[np.ndarray], white_level: float, to
         raise ValueError(f"images must all be (H, W, 3) of one size, got shapes {sorted(shapes)}")
     batch = np.stack([im.astype(np.float32) for im in images_bgr])  # (B, H, W, 3)
     wl = np.array([white_level], np.float32)
-    maps = session.run(list(names), {"image": batch, "white_level": wl,
+    outs = session.run(list(names), {"image": batch, "white_level": wl,
                                      "features": np.zeros((0, n_features), np.float32)})
     results, all_feats = [], []
     for b in range(len(images_bgr)):
-        item = {n: m[b] for n, m in zip(names, maps)}
+        item = {n: m[b] for n, m in zip(names, outs)}
         labels, stats = label_top_k(item["segment_mask"], top_k, min_area)
         feats, _ = segment_features(labels, len(stats), stats, item.get("pole_prob"))
         item.update(labels=labels, stats=stats, features=feats)

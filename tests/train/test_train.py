@@ -121,3 +121,14 @@ def test_sigkill_leaves_a_loadable_checkpoint_and_resumes(toy, tmp_path):
                "--trainer.max_epochs", str(killed["epoch"] + 2), *QUIET])
     assert rc == 0
     assert _ckpt(last)["global_step"] > killed["global_step"]
+
+
+def test_cosine_schedule_decays_the_learning_rate(toy, tmp_path):
+    run = tmp_path / "run"
+    rc = main(["train", "--data", str(toy), "--config", str(REPO / "configs/joint.yaml"), "--out", str(run),
+               "--trainer.max_epochs", "2", "--model.lr_schedule", "cosine", *QUIET])
+    assert rc == 0
+    ck = _ckpt(run / "checkpoints" / "last.ckpt")
+    (sched,) = ck["lr_schedulers"]
+    # at the end of the run both groups sit at 5 % of their base rates
+    assert sched["_last_lr"] == pytest.approx([0.05 * b for b in sched["base_lrs"]], rel=1e-3)
