@@ -22,6 +22,8 @@ model:
   threshold: 0.5
   pretrain_steps: 300
   pretrain_lr: 0.01
+  # decay both learning rates along a cosine: at a constant rate the validation F1 swung by 0.2
+  lr_schedule: cosine
 data:
   max_side: 768
   crop_width: 320
@@ -29,4 +31,4 @@ data:
   val_fraction: 0.2
   seed: 0
 trainer:
-  max_epochs: 20
+  max_epochs: 12

@@ -1,9 +1,7 @@
 """``polenet bench speed`` and ``polenet bench matching``: the benchmarks, one command each."""
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 
 def register(subparsers) -> None:
@@ -27,7 +25,7 @@ def register(subparsers) -> None:
     s.add_argument("--json", default="speed.json", help="where to write the results (default speed.json)")
     s.set_defaults(func=run_speed)
     m = sub.add_parser("matching", help="polenet.stereo.match_points on Middlebury beside SGBM and plain NCC "
-                       "(runs benchmarks/middlebury_matching.py of a repository checkout)")
+                       "(polenet.stereo.middlebury_bench, also benchmarks/middlebury_matching.py)")
     m.add_argument("data_dir", help="folder of Middlebury scenes (e.g. ../shared/data/middlebury)")
     m.add_argument("--points", type=int, default=2000)
     m.add_argument("--seed", type=int, default=0)
@@ -56,25 +54,9 @@ def run_speed(args) -> int:
     return 0 if all("error" not in r for r in doc["contenders"]) else 1
 
 
-def _find_matching_script() -> Path | None:
-    """``benchmarks/middlebury_matching.py`` of the repository this package was installed from (editable)."""
-    import polenet
-
-    root = Path(polenet.__file__).resolve().parent.parent
-    cand = root / "benchmarks" / "middlebury_matching.py"
-    return cand if cand.is_file() else None
-
-
 def run_matching(args) -> int:
-    from polenet.errors import InputError
+    from polenet.stereo.middlebury_bench import main as bench_main
 
-    script = _find_matching_script()
-    if script is None:
-        raise InputError(None, "polenet bench matching runs benchmarks/middlebury_matching.py, which is in the "
-                         "repository, not in an installed wheel: run it from a checkout (pip install -e .)")
-    spec = importlib.util.spec_from_file_location("polenet_bench_middlebury_matching", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
     argv = [str(args.data_dir), "--points", str(args.points), "--seed", str(args.seed), "--texture",
             str(args.texture), "--json", str(args.json)]
-    return int(module.main(argv))
+    return int(bench_main(argv))

@@ -159,3 +159,32 @@ def test_input_types_and_errors(motorcycle):
         StereoMatcher(make_rig(T=np.array([0.0, -0.12, 0.0])))
     empty_r, empty_s = match_points(left, right, np.zeros((0, 2)), rig)
     assert empty_r.shape == (0, 2) and empty_s.shape == (0,)
+
+
+def test_bench_matching_runs_from_the_installed_package(tmp_path, monkeypatch):
+    """`polenet bench matching` needs no checkout: a Middlebury-layout scene made from skimage's Motorcycle."""
+    import json
+
+    skdata = pytest.importorskip("skimage.data")
+    from polenet.cli.main import main
+
+    left, right, disp = skdata.stereo_motorcycle()
+    scene = tmp_path / "data" / "Motorcycle"
+    scene.mkdir(parents=True)
+    cv2.imwrite(str(scene / "im0.png"), left[..., ::-1])
+    cv2.imwrite(str(scene / "im1.png"), right[..., ::-1])
+    h, w = disp.shape
+    with open(scene / "disp0GT.pfm", "wb") as fh:
+        fh.write(f"Pf\n{w} {h}\n-1.0\n".encode())
+        fh.write(np.ascontiguousarray(disp[::-1].astype("<f4")).tobytes())
+    cv2.imwrite(str(scene / "mask0nocc.png"), np.where(np.isfinite(disp), 255, 0).astype(np.uint8))
+    m = MOTORCYCLE
+    (scene / "calib.txt").write_text(f"cam0=[{m['f']} 0 {m['cx0']}; 0 {m['f']} {m['cy']}; 0 0 1]\n"
+                                     f"cam1=[{m['f']} 0 {m['cx1']}; 0 {m['f']} {m['cy']}; 0 0 1]\n"
+                                     f"doffs={m['doffs']}\nbaseline={1000 * m['baseline_m']}\nwidth={w}\n"
+                                     f"height={h}\nndisp=70\nvmin=6\nvmax=62\n")
+    monkeypatch.chdir(tmp_path)  # not the repository: the benchmark comes from the package
+    out = tmp_path / "m.json"
+    assert main(["bench", "matching", str(tmp_path / "data"), "--points", "60", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["mean"]["polenet"]["matched"] > 0.3 and doc["mean"]["sgbm"]["matched"] > 0.3
