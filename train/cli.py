@@ -94,7 +94,14 @@ def run_training(data: str, val: str | None, config: str | None, out: str, rest:
 
     # polenet's own parser has read sys.argv and hands LightningCLI the rest as `args`
     warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+    # Lightning 2.6's own use of a torch API it deprecated: nothing a user can act on
+    warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
     os.makedirs(out, exist_ok=True)
+    # Lightning gives its loggers their own INFO handler ("GPU available: False", "Restored all
+    # states", ...): follow polenet's level instead (-v shows them), so that an error is one line
+    level = logging.getLogger().getEffectiveLevel()
+    for name in ("lightning.pytorch", "lightning.fabric", "lightning_fabric", "pytorch_lightning"):
+        logging.getLogger(name).setLevel(max(level, logging.INFO) if level > logging.INFO else level)
     trainer_defaults = {
         "accelerator": "cpu",
         "deterministic": True,
