@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from polenet.data.dataset import (
-    Instance, LabelledDataset, LabelledImage, check_polygon, image_size, polygon_bbox, safe_join, source_id,
+    Instance, LabelledDataset, LabelledImage, check_polygon, image_size, polygon_bbox, safe_join, source_id, read_json,
 )
 from polenet.errors import InputError
 
@@ -149,16 +149,7 @@ def mask_annotation(mask: np.ndarray, ann_id: int, image_id: int, category_id: i
 
 # ------------------------------------------------------------------------------------------------ read
 def _read_json(path: Path) -> Any:
-    if not path.is_file():
-        raise InputError(path, "annotation file does not exist")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise InputError(path, f"malformed JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "not UTF-8 text") from None
-    except ValueError as exc:  # an integer of more than 4300 digits
-        raise InputError(path, f"malformed JSON ({str(exc).splitlines()[0][:120]})") from None
+    return read_json(path, "annotation file does not exist")
 
 
 def _int(value: Any, path: Path, entry: str, positive: bool = False) -> int:

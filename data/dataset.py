@@ -228,6 +228,22 @@ def split_by_source(dataset: LabelledDataset, val_fraction: float, seed: int = 0
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+def read_json(path: Path, missing: str = "file does not exist"):
+    """A JSON file's content, or one :class:`InputError` naming the file and what is wrong with it."""
+    import json
+
+    if not path.is_file():
+        raise InputError(path, missing)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise InputError(path, f"malformed JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "not UTF-8 text") from None
+    except ValueError as exc:  # an integer of more than 4300 digits
+        raise InputError(path, f"malformed JSON ({str(exc).splitlines()[0][:120]})") from None
+
+
 def polygons_to_mask(polygons: Sequence[np.ndarray], size: tuple[int, int]) -> np.ndarray:
     """Rasterise polygons given in continuous pixel coordinates (even-odd rule per polygon, union).
 

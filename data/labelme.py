@@ -7,7 +7,6 @@ in a ``labels.txt`` in the dataset folder (LabelMe's own ``--labels`` file; ``__
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 from pathlib import Path
@@ -16,7 +15,7 @@ import numpy as np
 
 from polenet.data.dataset import (
     CATEGORIES, Instance, LabelledDataset, LabelledImage, check_polygon, image_size, polygon_bbox, safe_join,
-    source_id,
+    source_id, read_json,
 )
 from polenet.errors import InputError
 
@@ -50,14 +49,7 @@ def load_labelme(root: str | os.PathLike) -> LabelledDataset:
     items = []
     used: list[str] = []
     for jf in sorted(root.glob("*.json")):
-        try:
-            doc = json.loads(jf.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise InputError(jf, f"malformed JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-        except UnicodeDecodeError:
-            raise InputError(jf, "not UTF-8 text") from None
-        except ValueError as exc:  # an integer of more than 4300 digits
-            raise InputError(jf, f"malformed JSON ({str(exc).splitlines()[0][:120]})") from None
+        doc = read_json(jf)
         if not isinstance(doc, dict) or not isinstance(doc.get("shapes"), list) or "imagePath" not in doc:
             raise InputError(jf, "not a LabelMe file (needs 'shapes' and 'imagePath')")
         img = safe_join(root, str(doc["imagePath"]).replace("\\", "/"), jf, "imagePath")

@@ -529,6 +529,13 @@ def _corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
 
+
+def _shape_boxes(shape: Shape) -> list | None:
+    """The axis-aligned boxes that bound ``shape`` (one per part), or ``None`` when it is unbounded."""
+    if hasattr(shape, "boxes"):
+        return shape.boxes()
+    return [shape.aabb] if shape.aabb is not None else None
+
 class PinholeCuller:
     """Culls rays from one common origin: each shape's boxes are projected onto the plane z = 1 of a
     frame looking along ``axis``; only rays whose direction falls in the projected box are tested.
@@ -548,7 +555,7 @@ class PinholeCuller:
         self.n = len(d)
 
     def candidates(self, shape: Shape) -> np.ndarray | None:
-        boxes = shape.boxes() if hasattr(shape, "boxes") else ([shape.aabb] if shape.aabb is not None else None)
+        boxes = _shape_boxes(shape)
         if boxes is None:
             return None
         out = []
@@ -580,7 +587,7 @@ class SunCuller:
         self.bins = _Bins(q[:, :2])
 
     def candidates(self, shape: Shape) -> np.ndarray | None:
-        boxes = shape.boxes() if hasattr(shape, "boxes") else ([shape.aabb] if shape.aabb is not None else None)
+        boxes = _shape_boxes(shape)
         if boxes is None:
             return None
         out = []
