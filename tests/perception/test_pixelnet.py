@@ -148,3 +148,23 @@ def test_onnx_pixel_score_model_runs_in_the_runtime(tmp_path):
     np.testing.assert_allclose(out["features"][:, 10], ref[valid][:, 10].numpy(), atol=1e-4)
     np.testing.assert_allclose(out["scores"], scores.numpy(), atol=1e-3)
     assert isinstance(model.session, ort.InferenceSession)
+
+
+def test_runtime_refuses_a_pixel_score_model_without_pole_prob(tmp_path):
+    """An 11-feature graph whose pole_prob output was cut off is refused with one clear error."""
+    onnx = pytest.importorskip("onnx")
+    from polenet.errors import InputError
+    from polenet.export.onnx_export import export_model
+    from polenet.runtime.model import OnnxModel
+
+    torch.manual_seed(0)
+    net = PolePerception.from_config({"pixelnet": PIXELNET, "classifier": {"pixel_score": True}}).eval()
+    path = export_model(net, tmp_path / "m.onnx")
+    model = onnx.load(str(path))
+    keep = [o for o in model.graph.output if o.name != "pole_prob"]
+    del model.graph.output[:]
+    model.graph.output.extend(keep)
+    cut = tmp_path / "cut.onnx"
+    onnx.save(model, str(cut))
+    with pytest.raises(InputError, match="pixel_score feature but has no pole_prob output"):
+        OnnxModel.load(cut)
