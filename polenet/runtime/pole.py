@@ -28,6 +28,7 @@ points (top and bottom inlier of the line) moved independently by ``sigma_px`` a
 from __future__ import annotations
 
 import logging
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -54,6 +55,7 @@ log = logging.getLogger(__name__)
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 40, 1e-12)
 _MIN_EDGE_POINTS = 8          # fewer inlier rows than this: the edge is not measured
 _END_ROWS_FRACTION = 0.03     # rows dropped at each end of a segment (pole top cap, ragged ends)
+_HOLE_FRACTION = 0.5  # row gaps up to this fraction of the median run width are inside the silhouette
 _OUTLIER_FLOOR_PX = 1.5      # edge points closer than this to their line are never outliers
 _MIN_PLANE_ANGLE_DEG = 0.5    # bisecting planes closer than this to parallel: no 3D axis
 _MIN_DEPTH_M = 0.2
@@ -114,6 +116,9 @@ class PoleSegment2D:
     image_size: tuple[int, int]
     touches_border: bool
     mask: np.ndarray | None = field(default=None, repr=False, compare=False)
+    #: the other edge hypothesis (with or without holes bridged, see describe_segment), tried by
+    #: measure_pole when this one fails the pole spec's diameter gate
+    alternative: "PoleSegment2D | None" = field(default=None, repr=False, compare=False)
 
     @property
     def has_edges(self) -> bool:
@@ -136,8 +141,12 @@ class PoleSegment2D:
         }
 
 
-def _row_runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Longest run of each row: rows (R,), start (R,) and end (R,) columns (end exclusive)."""
+def _row_runs(mask: np.ndarray, max_gap: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Longest run of each row: rows (R,), start (R,) and end (R,) columns (end exclusive).
+
+    Runs of a row separated by at most ``max_gap`` background pixels count as one run (a hole inside
+    the silhouette, e.g. a shadowed strip the per-pixel network left out, must not move its edge).
+    """
     padded = np.zeros((mask.shape[0], mask.shape[1] + 2), np.int8)
     padded[:, 1:-1] = mask
     diff = np.diff(padded, axis=1)
@@ -145,6 +154,11 @@ def _row_runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     er, ec = np.nonzero(diff == -1)  # row-major order: the k-th start pairs with the k-th end
     if sr.size == 0:
         return sr, sc, ec
+    if max_gap > 0 and sr.size > 1:
+        new = np.r_[True, (sr[1:] != sr[:-1]) | (sc[1:] - ec[:-1] > max_gap)]
+        first = np.flatnonzero(new)
+        last = np.r_[first[1:] - 1, sr.size - 1]
+        sr, sc, ec = sr[first], sc[first], ec[last]
     length = ec - sc
     order = np.lexsort((-length, sr))
     rows_sorted = sr[order]
@@ -179,6 +193,32 @@ def _fit_line_tls(points: np.ndarray, floor: float, iterations: int = 4
     return line, keep, float(np.sqrt(np.mean(r**2))) if keep.any() else float("nan")
 
 
+def _silhouette_edges(runs: tuple[np.ndarray, np.ndarray, np.ndarray], bbox: tuple[int, int, int, int],
+                      w: int, h: int) -> tuple[EdgeLine | None, EdgeLine | None, bool]:
+    """Left and right silhouette edge lines fitted to the ends of the rows' runs (``None`` where fewer
+    than the minimum rows show an edge uncut), and whether a run touches the image border."""
+    rows, start, end = runs
+    touches = bool((start == 0).any() or (end == w).any())
+    # drop the ragged ends (the pole's top cap, a cut base) unless the segment is cut by the image there
+    n_end = max(2, int(round(_END_ROWS_FRACTION * (bbox[3] - bbox[1]))))
+    inner = np.ones(rows.size, bool)
+    if bbox[1] > 0:
+        inner &= rows >= bbox[1] + n_end
+    if bbox[3] < h:
+        inner &= rows < bbox[3] - n_end
+    edges: dict[str, EdgeLine | None] = {}
+    for side, cols, cut in (("left", start - 0.5, start == 0), ("right", end - 0.5, end == w)):
+        sel = inner & ~cut
+        edges[side] = None
+        if sel.sum() >= _MIN_EDGE_POINTS:
+            pts = np.stack([cols[sel], rows[sel].astype(np.float64)], 1)
+            fit = _fit_line_tls(pts, _OUTLIER_FLOOR_PX)
+            if fit is not None and fit[1].sum() >= _MIN_EDGE_POINTS and abs(fit[0][0]) > 0.2:
+                line = fit[0] / math.hypot(fit[0][0], fit[0][1])
+                edges[side] = EdgeLine(line, pts[fit[1]], side, fit[2])
+    return edges["left"], edges["right"], touches
+
+
 def describe_segment(mask: np.ndarray) -> PoleSegment2D:
     """Describe a pole segment: bbox, centroid, image axis and its two silhouette edge lines.
 
@@ -201,26 +241,32 @@ def describe_segment(mask: np.ndarray) -> PoleSegment2D:
     h, w = m.shape
     bbox = (int(us.min()), int(vs.min()), int(us.max()) + 1, int(vs.max()) + 1)
     centroid = np.array([us.mean(), vs.mean()], dtype=np.float64)
-    rows, start, end = _row_runs(m)
-    touches = bool((start == 0).any() or (end == w).any())
-    # drop the ragged ends (the pole's top cap, a cut base) unless the segment is cut by the image there
-    n_end = max(2, int(round(_END_ROWS_FRACTION * (bbox[3] - bbox[1]))))
-    inner = np.ones(rows.size, bool)
-    if bbox[1] > 0:
-        inner &= rows >= bbox[1] + n_end
-    if bbox[3] < h:
-        inner &= rows < bbox[3] - n_end
-    edges: dict[str, EdgeLine | None] = {}
-    for side, cols, cut in (("left", start - 0.5, start == 0), ("right", end - 0.5, end == w)):
-        sel = inner & ~cut
-        edges[side] = None
-        if sel.sum() >= _MIN_EDGE_POINTS:
-            pts = np.stack([cols[sel], rows[sel].astype(np.float64)], 1)
-            fit = _fit_line_tls(pts, _OUTLIER_FLOOR_PX)
-            if fit is not None and fit[1].sum() >= _MIN_EDGE_POINTS and abs(fit[0][0]) > 0.2:
-                line = fit[0] / math.hypot(fit[0][0], fit[0][1])
-                edges[side] = EdgeLine(line, pts[fit[1]], side, fit[2])
-    le, re_ = edges["left"], edges["right"]
+    runs = _row_runs(m)
+    plain = _silhouette_edges(runs, bbox, w, h)
+    if not (runs[0].size and _HOLE_FRACTION > 0):
+        return _segment_from_edges(m, vs, us, bbox, centroid, *plain)
+    # a hole inside the silhouette (a shadowed strip the per-pixel network left out) moves the longest
+    # run's end; bridging gaps narrower than half the typical width fixes that, but it also joins a
+    # same-coloured background piece to the pole. The edges that fit straighter come first; the other
+    # hypothesis rides along for measure_pole's diameter gate.
+    bridged = _silhouette_edges(_row_runs(m, _HOLE_FRACTION * float(np.median(runs[2] - runs[1]))), bbox, w, h)
+    both = all(e is not None for e in (*plain[:2], *bridged[:2]))
+    if not both:
+        return _segment_from_edges(m, vs, us, bbox, centroid, *plain)
+    same = all(np.array_equal(a.points, b.points) for a, b in zip(plain[:2], bridged[:2]))
+    if same:
+        return _segment_from_edges(m, vs, us, bbox, centroid, *plain)
+    first, second = ((bridged, plain) if bridged[0].rms_px + bridged[1].rms_px < plain[0].rms_px + plain[1].rms_px
+                     else (plain, bridged))
+    return dataclasses.replace(_segment_from_edges(m, vs, us, bbox, centroid, *first),
+                               alternative=_segment_from_edges(m, vs, us, bbox, centroid, *second))
+
+
+def _segment_from_edges(m: np.ndarray, vs: np.ndarray, us: np.ndarray, bbox: tuple[int, int, int, int],
+                        centroid: np.ndarray, le: EdgeLine | None, re_: EdgeLine | None, touches: bool
+                        ) -> PoleSegment2D:
+    """The :class:`PoleSegment2D` of a mask given its silhouette edges (image axis from them)."""
+    h, w = m.shape
     if le is not None and re_ is not None:
         # mid-line of the two edges: points halfway between them at two rows
         v_top, v_bot = float(bbox[1]), float(bbox[3] - 1)
@@ -579,6 +625,30 @@ def _seeds_estimate(left: PoleSegment2D, right: PoleSegment2D, left_bgr: np.ndar
 def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_bgr: np.ndarray | None,
                  right_bgr: np.ndarray | None, rig: StereoRig | None, spec: PoleSpec | None = None,
                  sigma_px: float = 0.25, method: str = "planes", refine: bool = True) -> PoleMeasurement:
+    """Measure a pole in 3D from its left and right segments (see :func:`_measure_pole`).
+
+    When the measurement fails the spec's diameter gate and a segment carries a second edge hypothesis
+    (``alternative``: holes inside the silhouette bridged or not), the other combinations are measured
+    too and the first that passes the gate is returned.
+    """
+    m = _measure_pole(left_seg, right_seg, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
+    if m.diameter_ok is not False or right_seg is None:
+        return m
+    lefts = [left_seg] + ([left_seg.alternative] if left_seg.alternative is not None else [])
+    rights = [right_seg] + ([right_seg.alternative] if right_seg.alternative is not None else [])
+    for ls in lefts:
+        for rs in rights:
+            if ls is left_seg and rs is right_seg:
+                continue
+            alt = _measure_pole(ls, rs, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
+            if alt.diameter_ok:
+                return alt
+    return m
+
+
+def _measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_bgr: np.ndarray | None,
+                  right_bgr: np.ndarray | None, rig: StereoRig | None, spec: PoleSpec | None = None,
+                  sigma_px: float = 0.25, method: str = "planes", refine: bool = True) -> PoleMeasurement:
     """Measure a pole in 3D from its left and right segments.
 
     Args:

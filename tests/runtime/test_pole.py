@@ -82,6 +82,19 @@ def test_describe_segment_vertical_and_leaning_left():
     assert describe_segment(lean_left).axis_angle_deg < 90
 
 
+def test_describe_segment_bridges_holes_inside_the_silhouette():
+    """A shadowed strip left out of the lower half (the demo pole) must not move the left edge; an arm
+    stuck to one side (no gap) and a separate blob beyond a wide gap do not move the edges either."""
+    mask = np.zeros((300, 300), bool)
+    mask[10:290, 100:160] = True
+    mask[150:290, 112:125] = False           # a 13-px hole in 140 rows, inside the 60-px silhouette
+    mask[60:70, 160:260] = True              # a cross-arm stub on the right, rows 60-69
+    mask[200:280, 200:230] = True            # a separate blob, 40 px away
+    seg = describe_segment(mask)
+    assert abs(seg.left_edge.u_at(200) - 99.5) < 0.5 and abs(seg.right_edge.u_at(200) - 159.5) < 0.5
+    assert seg.left_edge.rms_px < 0.5
+
+
 def test_describe_segment_rejects_bad_masks():
     with pytest.raises(ValueError, match="empty"):
         describe_segment(np.zeros((10, 10), bool))
