@@ -122,9 +122,9 @@ def run_perception(session, images_bgr: list[np.ndarray], white_level: float, to
         images_bgr: ``(H, W, 3)`` BGR uint8/uint16 arrays, all of the same size.
         white_level: full scale of the raw values (:func:`polenet.imageio.white_level`).
         top_k, min_area: as in the model's metadata (``top_k``, ``min_area``).
-        maps: the pixel maps to return (``segment_mask`` is always computed). onnxruntime runs only
-            what the requested outputs need: the detector asks for ``("segment_mask",)``, which skips
-            the line stage (about a fifth of the pixel graph) and the other maps' copies.
+        maps: the pixel maps to return (``segment_mask`` is always returned); the detector asks for
+            ``("segment_mask",)`` only. (Measured with the shipped models on the demo pair, 15 runs:
+            no difference in time beyond the noise, 55-70 ms per pair either way for hand-tuned.)
 
     Returns:
         per image a dict: the five ``(H, W)`` uint8 maps (``segment_mask``, ``colour_mask``, ``edges``,
