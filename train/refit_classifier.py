@@ -140,7 +140,10 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
     if calibrate_pixels and net.pixelnet is not None:
         recall = pixel_threshold_recall(net, dm.val_dataloader())
         before = net.pixelnet.threshold
-        net.pixelnet.threshold = choose_pixel_threshold(recall)
+        if max((h for h, _ in recall.values()), default=0) > 0:
+            net.pixelnet.threshold = choose_pixel_threshold(recall)
+        else:  # no validation pole comes out whole at any threshold: no evidence to move it
+            log.warning("no validation pole is one segment at any PixelNet threshold: keeping %.2f", before)
         pixel = {"pixel_threshold": net.pixelnet.threshold, "pixel_threshold_before": before,
                  "val_poles_one_segment": {str(t): h for t, (h, _) in recall.items()},
                  "val_pole_instances": next(iter(recall.values()))[1] if recall else 0}

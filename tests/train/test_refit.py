@@ -29,7 +29,7 @@ def test_refit_with_pixel_score_exports_and_runs(tmp_path):
     toy = make_toy_dataset(tmp_path / "toy", n_pairs=8)
     run = tmp_path / "run"
     rc = main(["train", "--data", str(toy), "--config", str(REPO / "configs/stereo.yaml"), "--out", str(run),
-               "--trainer.max_epochs", "1", "--model.pretrain_steps", "20", "--data.crop_width", "64",
+               "--trainer.max_epochs", "2", "--model.pretrain_steps", "60", "--data.crop_width", "64",
                "--model.net.init_args.config.classifier", "{hidden: 10, pixel_score: false}", *QUIET])
     assert rc == 0
     out = tmp_path / "refit.ckpt"

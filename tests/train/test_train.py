@@ -85,7 +85,7 @@ def _polenet() -> list[str]:
 
 def test_ddp_two_cpu_processes_gloo(toy, tmp_path):
     run = tmp_path / "run"
-    cmd = _polenet() + ["train", "--data", str(toy), "--config", str(REPO / "configs/hand-tuned.yaml"),
+    cmd = _polenet() + ["-v", "train", "--data", str(toy), "--config", str(REPO / "configs/hand-tuned.yaml"),
                         "--out", str(run), "--trainer.strategy", "ddp", "--trainer.devices", "2",
                         "--trainer.max_epochs", "1", *QUIET]
     env = {**os.environ, "PL_DISABLE_FORK": "1", "OMP_NUM_THREADS": "1"}
