@@ -347,11 +347,15 @@ def peer_bounds_from(metadata: dict | None) -> dict[str, float] | None:
     return None
 
 
-def synthetic_pair(width: int = 768, height: int = 494, seed: int = 0, disparity: float = 40.0
+def synthetic_pair(width: int = 768, height: int = 494, seed: int = 0, disparity: float = 16.0
                    ) -> tuple[np.ndarray, np.ndarray]:
     """A simple deterministic test pair: a grey-blue tapered pole on a textured street-like background.
 
-    For the speed benchmark when no dataset is given; not a substitute for the synthetic scenes.
+    For the speed benchmark when no dataset is given; not a substitute for the synthetic scenes. With
+    :func:`polenet.evaluate.speed.default_rig` (f = 800 px, B = 0.12 m) the default 16 px disparity puts
+    the pole at Z = 6 m, 28-40 px wide: 0.21-0.30 m, a diameter the default pole spec accepts, so that
+    the timed pipeline is the whole one (at 40 px it was 0.08-0.12 m and the learned models' diameter
+    gate, rightly, rejected it).
     """
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)

@@ -59,9 +59,9 @@ def test_peer_detects_and_triangulates_the_builtin_pair():
     res = P.OpenCVPeer(rig=rig).detect(left, right, keep_all=True)
     assert len(res.poles) == 1
     pole = res.poles[0]
-    # the pair is drawn with a 40 px disparity: Z = f B / d = 800 * 0.12 / 40 = 2.4 m (position is on the axis,
+    # the pair is drawn with a 16 px disparity: Z = f B / d = 800 * 0.12 / 16 = 6 m (position is on the axis,
     # one radius behind the surface)
-    assert pole.position[2] == pytest.approx(2.4, abs=0.1)
+    assert pole.position[2] == pytest.approx(6.0, abs=0.3)
     assert pole.inclination_deg < 2.0
     assert set(P.stage_names(True)) <= set(res.timing_ms)
     assert all(c.mask.shape == left.shape[:2] for c in res.candidates)
@@ -87,6 +87,17 @@ def test_speed_worker_in_process():
     assert doc["peak_tracemalloc_mb"] > 0.3  # at least the HSV image of one 768x494 frame (1.1 MB) passes through
     assert doc["peak_rss_mb"] > 10
     assert doc["poles_per_pair"] == 1.0
+
+
+def test_learned_model_finds_the_builtin_pole_within_the_spec():
+    """The speed benchmark's default pair must exercise the whole pipeline: the shipped model reports
+    its pole with a diameter inside the default spec."""
+    from polenet.runtime.detector import Detector
+
+    left, right = P.synthetic_pair()
+    res = Detector.load("stereo", rig=S.default_rig()).detect(left, right)
+    assert len(res.poles) == 1 and res.poles[0].diameter is not None
+    assert 0.18 <= res.poles[0].diameter <= 0.40 and res.poles[0].position[2] == pytest.approx(6.0, abs=0.5)
 
 
 def test_bench_speed_command_writes_json(tmp_path, capsys):
