@@ -30,13 +30,13 @@ from torch import nn
 from polenet._version import __version__
 from polenet.atomic import atomic_path
 from polenet.perception.model import PolePerception
-from polenet.runtime.features import FEATURE_NAMES, HU_SCALES, N_FEATURES, PIXEL_SCORE
+from polenet.runtime.features import FEATURE_NAMES, HU_SCALES, MAP_OUTPUTS, N_FEATURES, PIXEL_SCORE
 
 __all__ = ["InferenceGraph", "export_model", "PIXEL_OUTPUTS", "INPUT_ENCODING"]
 
 log = logging.getLogger(__name__)
 
-PIXEL_OUTPUTS = ("segment_mask", "colour_mask", "edges", "vlines", "hlines")
+PIXEL_OUTPUTS = MAP_OUTPUTS  # the uint8 maps, in the runtime's order
 INPUT_ENCODING = ("image: (B, H, W, 3) float32 BGR raw sensor values (uint8 or uint16 cast to float); "
                   "white_level: (1,) float32 full-scale value; features: (N, F) float32, F = len(feature_names)")
 OPSET = 18

@@ -40,8 +40,7 @@ def parity_report(perception, path: str | os.PathLike, images: list[np.ndarray] 
         img[:, 70:90] = (150, 128, 115)
         images = [np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)]
     if features is None:
-        width = 10 + bool(getattr(perception, "pixel_score", False))
-        features = np.random.default_rng(1).normal(size=(32, width)).astype(np.float32)
+        features = np.random.default_rng(1).normal(size=(32, perception.classifier.n_features)).astype(np.float32)
     batch = np.stack([im.astype(np.float32) for im in images])
     wl = np.array([white_level], np.float32)
     sess = make_session(path)

@@ -101,7 +101,7 @@ def run_training(data: str, val: str | None, config: str | None, out: str, rest:
     # states", ...): follow polenet's level instead (-v shows them), so that an error is one line
     level = logging.getLogger().getEffectiveLevel()
     for name in ("lightning.pytorch", "lightning.fabric", "lightning_fabric", "pytorch_lightning"):
-        logging.getLogger(name).setLevel(max(level, logging.INFO) if level > logging.INFO else level)
+        logging.getLogger(name).setLevel(level)
     trainer_defaults = {
         "accelerator": "cpu",
         "deterministic": True,

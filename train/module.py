@@ -26,6 +26,19 @@ log = logging.getLogger(__name__)
 Init = Literal["config", "hand-tuned", "statistical"]
 
 
+def best_f1_threshold(scores: torch.Tensor, is_pole: torch.Tensor) -> tuple[float, float]:
+    """(threshold, F1): the decision threshold of the grid 0.05, 0.06, ..., 0.95 that maximises the F1
+    of ``scores >= threshold`` against the bool ``is_pole`` (the lowest such threshold on ties)."""
+    best = (0.05, -1.0)
+    for thr in torch.linspace(0.05, 0.95, 91).tolist():
+        pred = scores >= thr
+        tp, fp, fn = int((pred & is_pole).sum()), int((pred & ~is_pole).sum()), int((~pred & is_pole).sum())
+        f1 = 2 * tp / max(2 * tp + fp + fn, 1)
+        if f1 > best[1]:
+            best = (thr, f1)
+    return best
+
+
 class PoleLitModule(L.LightningModule):
     """Lightning wrapper of :class:`PolePerception`.
 
@@ -256,14 +269,7 @@ class PoleLitModule(L.LightningModule):
         t = torch.cat(self._val_targets) > 0.5
         if not t.any():
             return None
-        best = (float(self.hparams.threshold), -1.0)
-        for thr in torch.linspace(0.05, 0.95, 91).tolist():
-            pred = p >= thr
-            tp, fp, fn = (pred & t).sum(), (pred & ~t).sum(), (~pred & t).sum()
-            f1 = float(2 * tp / max(int(2 * tp + fp + fn), 1))
-            if f1 > best[1]:
-                best = (thr, f1)
-        return best
+        return best_f1_threshold(p, t)
 
     def on_validation_epoch_end(self) -> None:
         counts = self.all_gather(self._counts).reshape(-1, 3).sum(0) if self.trainer.world_size > 1 else self._counts

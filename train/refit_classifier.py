@@ -50,16 +50,11 @@ def _segments(net, loader) -> tuple[torch.Tensor, torch.Tensor]:
 PIXEL_THRESHOLDS = tuple(x / 4 for x in range(-4, 17))  # logits -1 .. 4
 
 
-def _boxes(labels, k: int) -> list[list[int]]:
-    """Boxes ``[x0, y0, x1, y1]`` (exclusive) of labels ``1..k`` present in an ``(H, W)`` label array."""
-    import numpy as np
+def _boxes(labels, ids) -> list[tuple[float, float, float, float]]:
+    """Boxes ``(x0, y0, x1, y1)`` (exclusive) of the label values ``ids`` present in an ``(H, W)`` array."""
+    from polenet.data.coco import mask_bbox
 
-    out = []
-    for s in range(1, k + 1):
-        ys, xs = np.nonzero(labels == s)
-        if len(xs):
-            out.append([int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1])
-    return out
+    return [b for i in ids if (b := mask_bbox(labels == i)) is not None]
 
 
 @torch.no_grad()
@@ -67,31 +62,28 @@ def pixel_threshold_recall(net, loader, thresholds=PIXEL_THRESHOLDS) -> dict[flo
     """For each PixelNet logit threshold: (poles with a segment of box IoU >= 0.5, poles) over ``loader``."""
     import numpy as np
 
-    from polenet.evaluate.matching import box_iou
+    from polenet.evaluate.matching import box_iou_matrix
     from polenet.perception.hsv import hsv_planes
 
     hits = {float(t): 0 for t in thresholds}
     total = 0
     for batch in loader:
         image, valid = batch["image"], batch["valid"]
-        out = net.pixel_forward(image, hard=True)
-        box = net.colour(hsv_planes(image), hard=True)
+        # the hard segment mask without its PixelNet factor (PolePerception.pixel_forward, hard path):
+        # colour box AND NOT edges; the PixelNet's logits once, thresholded below at each grid value
+        hsv = hsv_planes(image)
+        keep = net.colour(hsv, hard=True) * (1.0 - net.edges(hsv[2], hard=True)) * valid
         logit = net.pixelnet(image)
-        keep = box * (1.0 - out["edges"]) * valid
         for b in range(image.shape[0]):
             inst = batch["instances"][b, 0].numpy()
-            gts = []
-            for i in np.unique(inst[inst > 0]):
-                ys, xs = np.nonzero(inst == i)
-                gts.append([int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1])
+            gts = _boxes(inst, np.unique(inst[inst > 0]))
             total += len(gts)
             if not gts:
                 continue
             for t in hits:
-                seg = keep[b:b + 1] * (logit[b:b + 1] > t).to(keep.dtype)
-                labels, k = net.label_segments(seg)
-                boxes = _boxes(labels[0].numpy(), k)
-                hits[t] += sum(max([box_iou(g, bb) for bb in boxes] or [0.0]) >= 0.5 for g in gts)
+                labels, k = net.label_segments(keep[b:b + 1] * (logit[b:b + 1] > t).to(keep.dtype))
+                iou = box_iou_matrix(np.asarray(gts), np.asarray(_boxes(labels[0].numpy(), range(1, k + 1))))
+                hits[t] += int((iou.max(1, initial=0.0) >= 0.5).sum())
     return {t: (h, total) for t, h in hits.items()}
 
 
@@ -112,6 +104,7 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
                      calibrate_pixels: bool = True, pixel_score: bool | None = None) -> dict:
     """Refit the MLP of ``checkpoint`` on ``data``; write ``out``. Returns the figures (counts, F1)."""
     from polenet.train.datamodule import PoleDataModule
+    from polenet.train.module import best_f1_threshold
 
     try:
         ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
@@ -167,15 +160,7 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
         opt.step()
     with torch.no_grad():
         pv = clf(xv) if len(xv) else torch.zeros(0)
-    best = (0.5, -1.0)
-    for thr in torch.linspace(0.05, 0.95, 91).tolist():
-        pred, t = pv >= thr, yv > 0.5
-        tp, fp, fn = int((pred & t).sum()), int((pred & ~t).sum()), int((~pred & t).sum())
-        f1 = 2 * tp / max(2 * tp + fp + fn, 1)
-        if f1 > best[1]:
-            best = (thr, f1)
-    if best[1] < 0:
-        best = (0.5, float("nan"))
+    best = best_f1_threshold(pv, yv > 0.5)
     net.decision_threshold.fill_(best[0])
     ckpt["state_dict"] = {f"net.{k}": v for k, v in net.state_dict().items()}
     extra = dict(ckpt.get("polenet", {}))

@@ -529,12 +529,12 @@ def _corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
 
-
 def _shape_boxes(shape: Shape) -> list | None:
     """The axis-aligned boxes that bound ``shape`` (one per part), or ``None`` when it is unbounded."""
     if hasattr(shape, "boxes"):
         return shape.boxes()
     return [shape.aabb] if shape.aabb is not None else None
+
 
 class PinholeCuller:
     """Culls rays from one common origin: each shape's boxes are projected onto the plane z = 1 of a

@@ -201,9 +201,10 @@ class PolePerception(nn.Module):
         extra = {}
         if self.pixelnet is not None:  # learned front end: colour box AND per-pixel pole probability
             logit = self.pixelnet(image)
-            colour = colour * self.pixelnet.probability(logit, hard=hard)
-            if self.pixel_score or not hard:
-                extra["pole_prob"] = self.pixelnet.probability(logit, hard=False)
+            soft = self.pixelnet.probability(logit) if (self.pixel_score or not hard) else None
+            colour = colour * (self.pixelnet.probability(logit, hard=True) if hard else soft)
+            if soft is not None:
+                extra["pole_prob"] = soft
         edges = self.edges(value, hard=hard)
         vlines, hlines = self.lines(edges, hard=hard)
         return {"colour": colour, "edges": edges, "vlines": vlines, "hlines": hlines,

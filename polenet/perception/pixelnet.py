@@ -74,7 +74,7 @@ class PixelNet(nn.Module):
         ``sigmoid(logit - threshold)`` (soft)."""
         if hard:
             return (logit > self.threshold).to(logit.dtype)
-        return torch.sigmoid(logit - self.threshold) if self.threshold else torch.sigmoid(logit)
+        return torch.sigmoid(logit - self.threshold)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """Per-pixel pole logits.

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from polenet.errors import InputError
+from polenet.runtime.features import N_FEATURES
 
 log = logging.getLogger(__name__)
 
@@ -110,10 +111,10 @@ class OnnxModel:
                 metadata[key] = value
         width = next(i.shape[1] for i in session.get_inputs() if i.name == "features")
         names = metadata.get("feature_names")
-        if width not in (10, 11) or (isinstance(names, list) and len(names) != width):
+        if width not in (N_FEATURES, N_FEATURES + 1) or (isinstance(names, list) and len(names) != width):
             raise InputError(path, f"model takes {width} features per segment, its metadata names "
                                    f"{len(names) if isinstance(names, list) else 'none'}: not a polenet model this runtime reads")
-        if width == 11 and "pole_prob" not in outputs:
+        if width == N_FEATURES + 1 and "pole_prob" not in outputs:
             raise InputError(path, "model takes the pixel_score feature but has no pole_prob output")
         return cls(name=name, path=path, sha256=hashlib.sha256(data).hexdigest(), metadata=metadata, session=session)
 

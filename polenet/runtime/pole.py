@@ -28,9 +28,8 @@ points (top and bottom inlier of the line) moved independently by ``sigma_px`` a
 from __future__ import annotations
 
 import logging
-import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import cv2
@@ -243,23 +242,19 @@ def describe_segment(mask: np.ndarray) -> PoleSegment2D:
     centroid = np.array([us.mean(), vs.mean()], dtype=np.float64)
     runs = _row_runs(m)
     plain = _silhouette_edges(runs, bbox, w, h)
-    if not (runs[0].size and _HOLE_FRACTION > 0):
-        return _segment_from_edges(m, vs, us, bbox, centroid, *plain)
+    seg = _segment_from_edges(m, vs, us, bbox, centroid, *plain)
     # a hole inside the silhouette (a shadowed strip the per-pixel network left out) moves the longest
     # run's end; bridging gaps narrower than half the typical width fixes that, but it also joins a
     # same-coloured background piece to the pole. The edges that fit straighter come first; the other
     # hypothesis rides along for measure_pole's diameter gate.
     bridged = _silhouette_edges(_row_runs(m, _HOLE_FRACTION * float(np.median(runs[2] - runs[1]))), bbox, w, h)
-    both = all(e is not None for e in (*plain[:2], *bridged[:2]))
-    if not both:
-        return _segment_from_edges(m, vs, us, bbox, centroid, *plain)
-    same = all(np.array_equal(a.points, b.points) for a, b in zip(plain[:2], bridged[:2]))
-    if same:
-        return _segment_from_edges(m, vs, us, bbox, centroid, *plain)
-    first, second = ((bridged, plain) if bridged[0].rms_px + bridged[1].rms_px < plain[0].rms_px + plain[1].rms_px
-                     else (plain, bridged))
-    return dataclasses.replace(_segment_from_edges(m, vs, us, bbox, centroid, *first),
-                               alternative=_segment_from_edges(m, vs, us, bbox, centroid, *second))
+    if any(e is None for e in (*plain[:2], *bridged[:2])) or all(
+            np.array_equal(a.points, b.points) for a, b in zip(plain[:2], bridged[:2])):
+        return seg
+    alt = _segment_from_edges(m, vs, us, bbox, centroid, *bridged)
+    if bridged[0].rms_px + bridged[1].rms_px < plain[0].rms_px + plain[1].rms_px:
+        return replace(alt, alternative=seg)
+    return replace(seg, alternative=alt)
 
 
 def _segment_from_edges(m: np.ndarray, vs: np.ndarray, us: np.ndarray, bbox: tuple[int, int, int, int],
@@ -307,8 +302,6 @@ def refine_edges(seg: PoleSegment2D, image: np.ndarray, min_contrast: float = 0.
     Returns:
         a new :class:`PoleSegment2D` with refined ``left_edge``/``right_edge`` (the rest unchanged).
     """
-    from dataclasses import replace
-
     from polenet.imageio import to_gray_float
 
     gray = to_gray_float(image) if image.ndim == 3 else to_gray_float(np.dstack([image] * 3))

@@ -94,7 +94,7 @@ def detect_pairs(pairs: list[tuple[str, Path, Path]], pattern: tuple[int, int]):
     """Corners of every pair; ``(found, missing, image_size, unreadable)``.
 
     ``found`` is a list of ``(name, left_corners, right_corners)`` ((M, 2) float32 each), ``missing``
-    the names where the board was not found in both images, ``unreadable`` the ``InputError`` of
+    the names where the board was not found in both images, ``unreadable`` ``(name, InputError)`` for
     each image that could not be read (its pair is skipped: one bad file among many shots must not
     lose the calibration).
 
@@ -113,8 +113,7 @@ def detect_pairs(pairs: list[tuple[str, Path, Path]], pattern: tuple[int, int]):
                 grays.append(to_gray_u8(read_image(p)))
             except InputError as exc:
                 log.warning("pair %s skipped: %s", name, exc)
-                exc.pair = name
-                unreadable.append(exc)
+                unreadable.append((name, exc))
         if len(grays) < 2:
             continue
         for p, gray in zip((lp, rp), grays):
@@ -207,8 +206,8 @@ def calibrate_stereo(folder: str | os.PathLike, pattern: tuple[int, int] = (9, 6
     found, missing, size, unreadable = detect_pairs(pairs, pattern)
     if len(found) < min_pairs:
         if unreadable and not found and not missing:  # nothing readable at all: name the first bad file
-            raise unreadable[0]
-        why = f" ({len(unreadable)} unreadable, first: {unreadable[0]})" if unreadable else ""
+            raise unreadable[0][1]
+        why = f" ({len(unreadable)} unreadable, first: {unreadable[0][1]})" if unreadable else ""
         raise InputError(folder, f"the {pattern[0]}x{pattern[1]} board was found in {len(found)} of {len(pairs)} "
                                  f"pairs; calibration needs at least {min_pairs}{why}")
     obj = [board_points(pattern, square)] * len(found)
@@ -219,5 +218,5 @@ def calibrate_stereo(folder: str | os.PathLike, pattern: tuple[int, int] = (9, 6
     epi = float(np.mean(epipolar_distance(rig, np.concatenate(left), np.concatenate(right))))
     return CalibrationResult(rig=rig, rms=rms, per_pair_errors=per_pair, missing_pairs=missing,
                              used_pairs=[n for n, _, _ in found], epipolar_error=epi, unpaired=unpaired,
-                             unreadable=[str(e) for e in unreadable],
-                             unreadable_pairs=sorted({e.pair for e in unreadable}))
+                             unreadable=[str(e) for _, e in unreadable],
+                             unreadable_pairs=sorted({n for n, _ in unreadable}))

@@ -47,7 +47,7 @@ import numpy as np
 from polenet.atomic import write_text_atomic
 from polenet.stereo import StereoRig, match_points, triangulate
 
-log = logging.getLogger("benchmarks.middlebury_matching")
+log = logging.getLogger(__name__)
 WINDOW = 11
 BORDER = 20
 
