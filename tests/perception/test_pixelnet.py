@@ -114,24 +114,31 @@ def test_pixel_score_needs_a_pixelnet():
         PolePerception.from_config({"classifier": {"pixel_score": True}})
 
 
-def test_onnx_pixel_score_model_runs_in_the_runtime(tmp_path):
-    """Exported with pole_prob: the runtime's 11 features equal torch's, the scores the MLP's."""
+@pytest.fixture(scope="module")
+def pixel_score_onnx(tmp_path_factory):
+    """A pixel_score model and its exported file (one export for the tests below)."""
     pytest.importorskip("onnx")
-    import onnxruntime as ort
-
     from polenet.export.onnx_export import export_model
-    from polenet.export.parity import parity_report
-    from polenet.runtime.features import run_perception
-    from polenet.runtime.model import OnnxModel
 
-    skdata = pytest.importorskip("skimage.data")
     torch.manual_seed(0)
     net = PolePerception.from_config({"pixelnet": PIXELNET, "classifier": {"pixel_score": True},
                                       "colour": {"hue_low": 0.0, "hue_high": 6.28}, "segments": {"min_area": 10}})
     with torch.no_grad():
         net.pixelnet.body[-1].bias.fill_(0.5)
     net.eval()
-    path = export_model(net, tmp_path / "m.onnx")
+    return net, export_model(net, tmp_path_factory.mktemp("pixel_score") / "m.onnx")
+
+
+def test_onnx_pixel_score_model_runs_in_the_runtime(pixel_score_onnx):
+    """Exported with pole_prob: the runtime's 11 features equal torch's, the scores the MLP's."""
+    import onnxruntime as ort
+
+    from polenet.export.parity import parity_report
+    from polenet.runtime.features import run_perception
+    from polenet.runtime.model import OnnxModel
+
+    skdata = pytest.importorskip("skimage.data")
+    net, path = pixel_score_onnx
     model = OnnxModel.load(path)
     assert model.metadata["feature_names"][-1] == "pixel_score" and "pole_prob" in model.output_names()
     img = np.ascontiguousarray(skdata.astronaut()[::4, ::4, ::-1])
@@ -150,16 +157,13 @@ def test_onnx_pixel_score_model_runs_in_the_runtime(tmp_path):
     assert isinstance(model.session, ort.InferenceSession)
 
 
-def test_runtime_refuses_a_pixel_score_model_without_pole_prob(tmp_path):
+def test_runtime_refuses_a_pixel_score_model_without_pole_prob(pixel_score_onnx, tmp_path):
     """An 11-feature graph whose pole_prob output was cut off is refused with one clear error."""
     onnx = pytest.importorskip("onnx")
     from polenet.errors import InputError
-    from polenet.export.onnx_export import export_model
     from polenet.runtime.model import OnnxModel
 
-    torch.manual_seed(0)
-    net = PolePerception.from_config({"pixelnet": PIXELNET, "classifier": {"pixel_score": True}}).eval()
-    path = export_model(net, tmp_path / "m.onnx")
+    _, path = pixel_score_onnx
     model = onnx.load(str(path))
     keep = [o for o in model.graph.output if o.name != "pole_prob"]
     del model.graph.output[:]

@@ -319,9 +319,9 @@ def test_evaluate_bad_model(tmp_path, capfd, case):
 # ---------------------------------------------------------------------------------------- datasets
 def _bad_dataset(tmp_path: Path, case: str) -> tuple[Path, str, str]:
     """A small dataset whose labels are wrong; (dataset, file named, problem words)."""
+    root = tmp_path / "ds"
+    shutil.copytree(FIXTURES / case.split("-")[0], root)  # the case's layout: coco, labelme or yolo
     if case in ("coco-climbs-out", "coco-absolute", "coco-missing-image", "coco-nul"):
-        root = tmp_path / "ds"
-        shutil.copytree(FIXTURES / "coco", root)
         ann = root / "annotations.json"
         doc = json.loads(ann.read_text())
         name, words = {"coco-climbs-out": ("../outside/left.png", "climbs out of the dataset folder"),
@@ -332,32 +332,22 @@ def _bad_dataset(tmp_path: Path, case: str) -> tuple[Path, str, str]:
         ann.write_text(json.dumps(doc))
         return root, "annotations.json", words
     if case in ("labelme-climbs-out", "labelme-missing-image"):
-        root = tmp_path / "ds"
-        shutil.copytree(FIXTURES / "labelme", root)
         f = root / "pole_a.json"
         doc = json.loads(f.read_text())
         doc["imagePath"] = "../../pole_a.png" if case == "labelme-climbs-out" else "gone.png"
         f.write_text(json.dumps(doc))
         return root, "pole_a.json", "climbs out" if case == "labelme-climbs-out" else "image does not exist"
     if case == "coco-5000-digits":
-        root = tmp_path / "ds"
-        shutil.copytree(FIXTURES / "coco", root)
         ann = root / "annotations.json"
         ann.write_text(ann.read_text().replace('"id": 1', '"id": 1' + "0" * 5000, 1))
         return root, "annotations.json", "malformed JSON"
     if case == "yolo-label-without-image":
-        root = tmp_path / "ds"
-        shutil.copytree(FIXTURES / "yolo", root)
         (root / "labels" / "ghost.txt").write_text("0 0.5 0.5 0.1 0.1\n")
         return root, "ghost.txt", "has no image"
     if case == "yolo-off-image":
-        root = tmp_path / "ds"
-        shutil.copytree(FIXTURES / "yolo", root)
         (root / "labels" / "street_02.txt").write_text("0 0.5 0.5 0.1 1.9\n")
         return root, "street_02.txt", "leaves the image"
     if case == "yolo-nan-class":
-        root = tmp_path / "ds"
-        shutil.copytree(FIXTURES / "yolo", root)
         (root / "labels" / "street_02.txt").write_text("nan 0.5 0.5 0.1 0.1\n")
         return root, "street_02.txt", "is not a non-negative integer"
     raise AssertionError(case)

@@ -78,6 +78,15 @@ def _write(data: bytes | str, name: str) -> Path:
     return Path(p)
 
 
+def _check_file(data: bytes | str, suffix: str, check) -> None:
+    """Write ``data`` to a temporary file, run ``check`` on its path, remove the file."""
+    path = _write(data, suffix)
+    try:
+        check(path)
+    finally:
+        path.unlink()
+
+
 def _check_rig(path: Path) -> None:
     try:
         rig = StereoRig.load(path)
@@ -85,8 +94,6 @@ def _check_rig(path: Path) -> None:
         assert exc.path == str(path), exc
         assert str(exc).strip() and "\n" not in str(exc), repr(str(exc))
         return
-    finally:
-        pass
     w, h = rig.image_size
     assert w > 0 and h > 0
     for m in (rig.K1, rig.K2, rig.R, rig.T, rig.D1, rig.D2):
@@ -98,11 +105,7 @@ def _check_rig(path: Path) -> None:
 @fuzz(60)
 @given(mutated_text(CALIB_TEXT))
 def test_fuzz_calibration_mutated(text):
-    path = _write(text, ".yaml")
-    try:
-        _check_rig(path)
-    finally:
-        path.unlink()
+    _check_file(text, ".yaml", _check_rig)
 
 
 @fuzz(30)
@@ -111,11 +114,7 @@ def test_fuzz_calibration_mutated(text):
                  st.text(max_size=200).map(lambda t: "%YAML 1.2\n---\nK1: !!opencv-matrix\n" + t)))
 def test_fuzz_calibration_garbage(data):
     suffix = ".yaml" if not isinstance(data, bytes) or len(data) % 3 else (".xml", ".json", ".yml")[len(data) % 3]
-    path = _write(data, suffix)
-    try:
-        _check_rig(path)
-    finally:
-        path.unlink()
+    _check_file(data, suffix, _check_rig)
 
 
 # ------------------------------------------------------------------------------------------- pole spec
@@ -165,18 +164,10 @@ def _check_spec(path: Path) -> None:
 @fuzz(80)
 @given(spec_docs())
 def test_fuzz_pole_spec_values(doc):
-    path = _write(yaml.safe_dump(doc, allow_unicode=True), ".yaml")
-    try:
-        _check_spec(path)
-    finally:
-        path.unlink()
+    _check_file(yaml.safe_dump(doc, allow_unicode=True), ".yaml", _check_spec)
 
 
 @fuzz(40)
 @given(st.one_of(mutated_text(SPEC_TEXT), st.text(max_size=200), st.binary(max_size=200)))
 def test_fuzz_pole_spec_text(data):
-    path = _write(data, ".yaml")
-    try:
-        _check_spec(path)
-    finally:
-        path.unlink()
+    _check_file(data, ".yaml", _check_spec)
