@@ -48,6 +48,9 @@ __all__ = ["StereoMatcher", "MatchResult", "Refusal", "match_points"]
 
 log = logging.getLogger(__name__)
 
+#: half width and half height of the census window (9 x 7, 62 bits: libSGM's and Spangenberg et al.'s)
+_CENSUS_HALF = (4, 3)
+
 
 class Refusal(enum.IntEnum):
     """Why a point got no match (``MatchResult.reason``)."""
@@ -72,7 +75,11 @@ class MatchResult:
         reason: (N,) uint8 :class:`Refusal` codes; 0 where matched.
         disparity: (N,) float64 rectified disparity ``u_left - u_right`` in the matcher's rectified
             frame, pixels; NaN where refused.
-        second: (N,) float64 NCC of the second-best peak along the row (NaN when there is none).
+        second: (N,) float64 NCC of the second-best peak along the row (NaN when there is none); with
+            ``aggregation="sgm"`` the NCC at the second-best local minimum of the aggregated cost.
+        ambiguity: (N,) float64 the cost ratio of the ambiguity test, best / second (``aggregation="sgm"``:
+            aggregated costs; ``"none"``: ``(1 - best NCC) / (1 - second NCC)``); 0 when there is no
+            second candidate, NaN where the test was not reached.
     """
 
     right_uv: np.ndarray
@@ -80,6 +87,7 @@ class MatchResult:
     reason: np.ndarray
     disparity: np.ndarray
     second: np.ndarray
+    ambiguity: np.ndarray | None = None
 
     @property
     def matched(self) -> np.ndarray:
@@ -154,7 +162,8 @@ class StereoMatcher:
                  min_texture: float = 0.008, min_score: float = 0.5, max_ambiguity: float = 0.9,
                  min_margin: float = 0.02, lr_tolerance: float = 1.0, refine_iterations: int = 5,
                  support: str = "adaptive", gamma_colour: float = 12.0, gamma_space: float | None = None,
-                 slant: bool = False, symmetric: bool = False):
+                 slant: bool = False, symmetric: bool = False, aggregation: str = "sgm", path_length: int = 32,
+                 penalties: tuple[int, int] = (10, 120), census_blur: float = 0.7, refine_slopes: bool = True):
         if int(window) != window or window < 3 or window % 2 == 0:
             raise ValueError(f"window must be an odd integer >= 3, got {window}")
         if not (min_depth > 0) or not (max_depth > min_depth):
@@ -178,6 +187,20 @@ class StereoMatcher:
         if not gamma_colour > 0:
             raise ValueError(f"gamma_colour must be positive, got {gamma_colour}")
         self.support = support
+        if aggregation not in ("sgm", "none"):
+            raise ValueError(f"aggregation must be 'sgm' or 'none', got {aggregation!r}")
+        if int(path_length) != path_length or path_length < 1:
+            raise ValueError(f"path_length must be a positive integer, got {path_length}")
+        p1, p2 = penalties
+        if not 0 <= p1 <= p2 <= 1000 or int(p1) != p1 or int(p2) != p2:
+            raise ValueError(f"penalties must be integers with 0 <= P1 <= P2 <= 1000, got {penalties}")
+        self.aggregation = aggregation
+        self.path_length = int(path_length)
+        self.penalties = (int(p1), int(p2))
+        if not census_blur >= 0:
+            raise ValueError(f"census_blur must be >= 0, got {census_blur}")
+        self.census_blur = float(census_blur)
+        self.refine_slopes = bool(refine_slopes)
         self.slant = bool(slant)
         self.symmetric = bool(symmetric)
         self._shears = np.array([-0.3, -0.15, 0.0, 0.15, 0.3])
@@ -280,6 +303,10 @@ class StereoMatcher:
         s0, s1 = math.floor(s_lo), math.ceil(s_hi)
         r = self.window // 2
 
+        if self.aggregation == "sgm":
+            shift, score, second, ambiguity = self._match_sgm(Lr, Rr, Lc, valid_l, valid_r, xy, s0, s1, opts, reason)
+            return self._result(xy, shift, score, reason, second, ambiguity)
+
         # ---- forward search: left window against every right window of the row
         fwd = _search(Lr, Rr, Lc, valid_l, valid_r, xy, s0, s1, opts, reason, self.min_texture * 255.0)
         best, second, k, k_first, scores, weights = fwd
@@ -302,6 +329,7 @@ class StereoMatcher:
             amb = np.where(np.isfinite(second), (1.0 - best) / np.maximum(1.0 - second, 1e-12), 0.0)
         margin = np.where(np.isfinite(second), best - second, np.inf)
         ambiguous = (reason == Refusal.OK) & ((amb > self.max_ambiguity) | (margin < self.min_margin))
+        ambiguity = np.where(cand, amb, np.nan)
         reason[ambiguous] = Refusal.AMBIGUOUS
 
         # ---- sub-pixel: Gauss-Newton on the zero-mean NCC objective
@@ -340,6 +368,11 @@ class StereoMatcher:
             idx = np.flatnonzero(ok)
             reason[idx[fail]] = Refusal.LEFT_RIGHT
 
+        return self._result(xy, shift, score, reason, second, ambiguity)
+
+    def _result(self, xy: np.ndarray, shift: np.ndarray, score: np.ndarray, reason: np.ndarray,
+                second: np.ndarray, ambiguity: np.ndarray) -> MatchResult:
+        n = xy.shape[0]
         ok = reason == Refusal.OK
         right_uv = np.full((n, 2), np.nan)
         if ok.any():
@@ -348,7 +381,108 @@ class StereoMatcher:
             right_uv[ok] = self._unrectify_right(rect_right)
         disparity = np.where(ok, -shift, np.nan)
         return MatchResult(right_uv=right_uv, score=np.where(ok, np.clip(score, -1.0, 1.0), np.nan),
-                           reason=reason, disparity=disparity, second=second)
+                           reason=reason, disparity=disparity, second=second, ambiguity=ambiguity)
+
+    def _match_sgm(self, Lr: np.ndarray, Rr: np.ndarray, Lc: np.ndarray, valid_l: np.ndarray | None,
+                   valid_r: np.ndarray | None, xy: np.ndarray, s0: int, s1: int, opts: _SearchOptions,
+                   reason: np.ndarray):
+        """Shift (N,), NCC score (N,) and second-candidate NCC (N,) by semi-global aggregation; sets ``reason``."""
+        n = xy.shape[0]
+        r = opts.r
+        size = 2 * r + 1
+        h, w = Lr.shape
+        shift = np.full(n, np.nan)
+        score = np.full(n, np.nan)
+        second = np.full(n, np.nan)
+        ambiguity = np.full(n, np.nan)
+        s0, s1 = max(s0, 2 * r - (w - 1)), min(s1, (w - 1) - 2 * r)  # shifts that can keep a window inside
+        if s1 - s0 < 2:
+            reason[reason == Refusal.OK] = Refusal.OFF_IMAGE
+            return shift, score, second, ambiguity
+        lo, hi, weights = _prepare_templates(Lr, Lc, valid_l, xy, s0, s1, opts, reason, self.min_texture * 255.0)
+        idx = np.flatnonzero(reason == Refusal.OK)
+        if not idx.size:
+            return shift, score, second, ambiguity
+        cx = np.rint(xy[idx, 0]).astype(np.int64)
+        cy = np.rint(xy[idx, 1]).astype(np.int64)
+        # census codes on the rows that the points' paths cross
+        k = self.path_length
+        need = np.zeros(h + 2 * k, bool)
+        for d in range(-(k - 1), k):
+            need[cy + d + k] = True
+        rows = np.flatnonzero(need[k:k + h])
+        hw, hh = _CENSUS_HALF
+        bits = (2 * hw + 1) * (2 * hh + 1) - 1
+        sig = self.census_blur
+        code_l, code_r = (_census(cv2.GaussianBlur(img, (0, 0), sig) if sig > 0 else img, rows, hw, hh)
+                          for img in (Lr, Rr))
+        census_ok, window_ok = [], []
+        for valid in (valid_l, valid_r):
+            if valid is None:
+                census_ok.append(None)
+                window_ok.append(None)
+            else:
+                v8 = valid.astype(np.uint8)
+                census_ok.append(cv2.erode(v8, np.ones((2 * hh + 1, 2 * hw + 1), np.uint8)).astype(bool))
+                window_ok.append(cv2.erode(v8, np.ones((size + 1, size + 1), np.uint8)).astype(bool))
+        p1, p2 = self.penalties
+        span = s1 - s0 + 1
+        shifts = s0 + np.arange(span)
+
+        # ---- forward: aggregated cost of every shift at the left point
+        S = _sgm_point_costs(code_l, code_r, census_ok[1], cx, cy, s0, s1, k, p1, p2, bits)
+        valid = (shifts[None, :] >= lo[idx, None]) & (shifts[None, :] <= hi[idx, None])
+        if window_ok[1] is not None:
+            valid &= window_ok[1][cy[:, None], np.clip(cx[:, None] + shifts[None, :], 0, w - 1)]
+        kk, off, best, sec, sec_k = _cost_minima(S, valid)
+        dead = ~np.isfinite(best)
+        reason[idx[dead]] = Refusal.OFF_IMAGE
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.where(np.isfinite(sec), best / np.maximum(sec, 1e-12), 0.0)
+        reason[idx[~dead & (ratio > self.max_ambiguity)]] = Refusal.AMBIGUOUS
+        ambiguity[idx] = np.where(dead, np.nan, ratio)
+        has_sec = ~dead & np.isfinite(sec)
+        if has_sec.any():  # the NCC of the second candidate, for MatchResult.second
+            j = idx[has_sec]
+            offs = np.arange(-r, r + 1, dtype=np.float64)
+            dx, dy = (a.reshape(1, -1) for a in np.meshgrid(offs, offs))
+            px, py = xy[j, 0, None] + dx, xy[j, 1, None] + dy
+            second[j] = _weighted_ncc(_bilinear(Lr, px, py), _bilinear(Rr, px + (s0 + sec_k[has_sec])[:, None], py),
+                                      weights[j].astype(np.float64))
+        s_int = s0 + kk
+        shift[idx] = s_int + off
+        keep = reason[idx] == Refusal.OK
+        idx, cx, cy, s_int = idx[keep], cx[keep], cy[keep], s_int[keep]
+
+        # ---- left-right: the right pixel's aggregated cost over the whole range, back along the left row
+        if idx.size:
+            xr = cx + s_int
+            S_back = _sgm_point_costs(code_r, code_l, census_ok[0], xr, cy, -s1, -s0, k, p1, p2, bits)
+            back = -s1 + np.arange(span)
+            vb = (xr[:, None] + back[None, :] >= r) & (xr[:, None] + back[None, :] <= w - 1 - r)
+            if window_ok[0] is not None:
+                vb &= window_ok[0][cy[:, None], np.clip(xr[:, None] + back[None, :], 0, w - 1)]
+            kb = _cost_minima(S_back, vb)[0]
+            fail = np.abs(back[kb] + s_int) > self.lr_tolerance
+            reason[idx[fail]] = Refusal.LEFT_RIGHT
+            idx = idx[~fail]
+
+        # ---- sub-pixel: Gauss-Newton on the weighted zero-mean NCC, from the aggregated cost's parabola
+        if idx.size:
+            if self.refine_iterations:
+                fn = _refine_affine if self.refine_slopes else _refine
+                refined, ncc, conv = fn(Lr, Rr, xy[idx], shift[idx], weights[idx], r, self.refine_iterations)
+                shift[idx[conv]] = refined[conv]
+                score[idx] = ncc
+                reason[idx[~conv]] = Refusal.REFINEMENT
+            else:
+                score[idx] = _refine(Lr, Rr, xy[idx], shift[idx], weights[idx], r, 0)[1]
+            low = (reason[idx] == Refusal.OK) & ~(score[idx] >= self.min_score)
+            reason[idx[low]] = Refusal.LOW_SCORE
+            # a repeated pattern: the aggregated costs of its copies differ by noise alone, the NCC says so
+            close = (reason[idx] == Refusal.OK) & (score[idx] - second[idx] < self.min_margin)
+            reason[idx[close]] = Refusal.AMBIGUOUS
+        return shift, score, second, ambiguity
 
     def _unrectify_right(self, rect: np.ndarray) -> np.ndarray:
         """Rectified right pixels (N, 2) -> original (distorted) right pixels (N, 2)."""
@@ -653,3 +787,226 @@ def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, with_dx: bool = Fal
     if with_dx:
         return value, (i01 - i00) * (1 - fy) + (i11 - i10) * fy
     return value
+
+
+# ---------------------------------------------------------------------- semi-global aggregation
+#: the 8 path directions of semi-global matching (Hirschmüller 2008), (dx, dy) steps *towards* the point
+_SGM_DIRECTIONS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [-1, -1], [1, -1], [-1, 1]], np.int64)
+
+
+def _census(img: np.ndarray, rows: np.ndarray, half_w: int, half_h: int) -> np.ndarray:
+    """(H, W) uint64 census codes (Zabih & Woodfill 1994) of ``img`` on the given rows (0 elsewhere).
+
+    Bit ``i`` is set where the ``i``-th neighbour of the ``(2 half_w + 1) x (2 half_h + 1)`` window
+    (centre excluded, row-major) is darker than the centre; borders are replicated.
+    """
+    h, w = img.shape
+    pad = cv2.copyMakeBorder(img, half_h, half_h, half_w, half_w, cv2.BORDER_REPLICATE)
+    centre = pad[rows + half_h, half_w:half_w + w]
+    code = np.zeros((rows.size, w), np.uint64)
+    bit = np.uint64(0)
+    one = np.uint64(1)
+    for dy in range(-half_h, half_h + 1):
+        band = pad[rows + half_h + dy]
+        for dx in range(-half_w, half_w + 1):
+            if dx == 0 and dy == 0:
+                continue
+            code |= (band[:, half_w + dx:half_w + dx + w] < centre).astype(np.uint64) << bit
+            bit += one
+    out = np.zeros((h, w), np.uint64)
+    out[rows] = code
+    return out
+
+
+def _sgm_point_costs(code_src: np.ndarray, code_dst: np.ndarray, valid_dst: np.ndarray | None, cx: np.ndarray,
+                     cy: np.ndarray, s0: int, s1: int, path_len: int, p1: int, p2: int, bits: int,
+                     batch: int = 48) -> np.ndarray:
+    """Semi-global aggregated census cost at integer pixels ``(cx, cy)`` of ``src``, for shifts ``s0..s1``.
+
+    The pixel's cost for shift ``s`` is the Hamming distance between its census code and that of
+    ``dst`` at ``(x + s, y)``. The aggregated cost is Hirschmüller's (2008) sum over 8 directions of
+    ``L_r(p, s) = C(p, s) + min(L_r(p - r, s), L_r(p - r, s +- 1) + P1, min_t L_r(p - r, t) + P2)
+    - min_t L_r(p - r, t)``. For one pixel, ``L_r`` depends only on the costs along the straight path
+    ``p, p - r, p - 2r, ...``, so each point needs ``8 x path_len`` cost rows, not a dense volume;
+    the paths start ``path_len - 1`` steps away (they are cut at the image edge). Right pixels off the
+    image or outside ``valid_dst`` cost half the ``bits`` of the census (no evidence either way).
+
+    Returns:
+        (N, s1 - s0 + 1) int32 aggregated costs, column ``j`` for shift ``s0 + j``.
+    """
+    h, w = code_src.shape
+    n = cx.size
+    span = s1 - s0 + 1
+    neutral = np.uint8(bits // 2)
+    # dst codes padded so that every x + s is an index, as windows of ``span`` shifts
+    pad_l, pad_r = max(0, -s0), max(0, s1)
+    dstp = np.zeros((h, pad_l + w + pad_r), np.uint64)
+    dstp[:, pad_l:pad_l + w] = code_dst
+    okp = np.zeros((h, pad_l + w + pad_r), bool)
+    okp[:, pad_l:pad_l + w] = True if valid_dst is None else valid_dst
+    dst_win = np.lib.stride_tricks.sliding_window_view(dstp, span, axis=1)  # (H, W', span)
+    ok_win = np.lib.stride_tricks.sliding_window_view(okp, span, axis=1)
+    steps = np.arange(path_len)[::-1]  # far end of the path first
+    out = np.empty((n, span), np.int32)
+    big = np.int16(30000)
+    for b0 in range(0, n, batch):
+        bx, by = cx[b0:b0 + batch], cy[b0:b0 + batch]
+        m = bx.size
+        px = bx[:, None, None] - _SGM_DIRECTIONS[None, :, 0, None] * steps[None, None, :]  # (m, 8, K)
+        py = by[:, None, None] - _SGM_DIRECTIONS[None, :, 1, None] * steps[None, None, :]
+        inside = (px >= 0) & (px < w) & (py >= 0) & (py < h)
+        px, py = np.clip(px, 0, w - 1), np.clip(py, 0, h - 1)
+        col = px + s0 + pad_l  # window start in the padded row
+        cost = np.bitwise_count(code_src[py, px][..., None] ^ dst_win[py, col])  # (m, 8, K, span) uint8
+        cost[~ok_win[py, col]] = neutral
+        cost = cost.astype(np.int16)
+        cost[~inside] = 0  # beyond the image edge: the path starts later
+        L = cost[:, :, 0, :].copy()
+        mn = L.min(axis=-1, keepdims=True)
+        nb = np.empty_like(L)
+        for j in range(1, path_len):
+            nb[..., 1:] = L[..., :-1]
+            nb[..., :1] = big
+            np.minimum(nb[..., :-1], L[..., 1:], out=nb[..., :-1])
+            nb += np.int16(p1)
+            np.minimum(nb, L, out=nb)
+            np.minimum(nb, mn + np.int16(p2), out=nb)
+            nb -= mn
+            nb += cost[:, :, j, :]
+            L, nb = nb, L
+            mn = L.min(axis=-1, keepdims=True)
+        out[b0:b0 + m] = L.sum(axis=1, dtype=np.int32)
+    return out
+
+
+def _prepare_templates(src: np.ndarray, guide: np.ndarray, valid_src: np.ndarray | None, xy: np.ndarray, s0: int,
+                       s1: int, opts: _SearchOptions, reason: np.ndarray, min_std: float):
+    """Window checks and support weights of the left windows, without the row search of :func:`_search`.
+
+    Sets ``reason`` in place (OFF_IMAGE: the window or the whole search range off the image or
+    the valid rectified area; FLAT) for points still OK.
+
+    Returns:
+        lo, hi (N,) int: the shifts ``s`` (relative to the rounded centre column) whose right window
+        lies inside the image; weights (N, S*S) float32 support weights (rows summing to 1).
+    """
+    r = opts.r
+    h, w = src.shape[:2]
+    n = xy.shape[0]
+    size = 2 * r + 1
+    lo = np.zeros(n, np.int64)
+    hi = np.zeros(n, np.int64)
+    weights = np.zeros((n, size * size), np.float32)
+    todo = reason == Refusal.OK
+    x, y = xy[:, 0], xy[:, 1]
+    with np.errstate(invalid="ignore"):
+        inside = todo & ((np.floor(x - r) >= 0) & (np.ceil(x + r) <= w - 1)
+                         & (np.floor(y - r) >= 0) & (np.ceil(y + r) <= h - 1))
+    xi = np.where(inside, np.rint(np.where(inside, x, 0)), 0).astype(np.int64)
+    lo[inside] = np.maximum(s0, r - xi[inside])
+    hi[inside] = np.minimum(s1, w - 1 - r - xi[inside])
+    inside &= hi - lo >= 2
+    if valid_src is not None and inside.any():
+        idx = np.flatnonzero(inside)
+        ix = np.floor(x[idx]).astype(np.int64) - r
+        iy = np.floor(y[idx]).astype(np.int64) - r
+        offs = np.arange(size + 1)
+        win = valid_src[iy[:, None, None] + offs[None, :, None], ix[:, None, None] + offs[None, None, :]]
+        inside[idx[~win.all(axis=(1, 2))]] = False
+    reason[todo & ~inside] = Refusal.OFF_IMAGE
+    idx = np.flatnonzero(inside)
+    if idx.size:
+        offs = np.arange(-r, r + 1, dtype=np.float64)
+        dx, dy = (a.reshape(1, -1) for a in np.meshgrid(offs, offs))
+        px, py = x[idx, None] + dx, y[idx, None] + dy  # (M, P)
+        tpl = _bilinear(src, px, py)
+        flat = tpl.std(axis=1) < min_std
+        reason[idx[flat]] = Refusal.FLAT
+        spatial = np.exp(-np.hypot(dx, dy) / opts.gamma_space)  # (1, P)
+        if opts.adaptive:
+            g = tpl if guide is src else _bilinear(guide, px, py)
+            centre = size * r + r
+            diff = np.abs(g - g[:, centre:centre + 1])
+            if diff.ndim == 3:
+                diff = diff.mean(axis=2)
+            wt = spatial * np.exp(-diff / opts.gamma_colour)
+        else:
+            wt = np.broadcast_to(np.ones_like(spatial), (idx.size, spatial.shape[1]))
+        weights[idx] = (wt / wt.sum(axis=1, keepdims=True)).astype(np.float32)
+    return lo, hi, weights
+
+
+def _cost_minima(S: np.ndarray, valid: np.ndarray):
+    """Best and second-best (local minimum more than 2 shifts away) of aggregated costs ``S`` (M, L).
+
+    Returns:
+        k (M,) int index of the minimum, parabola offset (M,) in [-0.5, 0.5], best (M,) and second (M,)
+        float costs (second inf where there is no other local minimum), sec_k (M,) index of the second.
+    """
+    m, length = S.shape
+    Sf = np.where(valid, S.astype(np.float64), np.inf)
+    k = np.argmin(Sf, axis=1)
+    rows = np.arange(m)
+    best = Sf[rows, k]
+    inf = np.full((m, 1), np.inf)
+    left_n = np.concatenate([inf, Sf[:, :-1]], axis=1)
+    right_n = np.concatenate([Sf[:, 1:], inf], axis=1)
+    minima = (Sf < left_n) & (Sf <= right_n) & np.isfinite(Sf)
+    minima &= np.abs(np.arange(length)[None, :] - k[:, None]) > 2
+    masked = np.where(minima, Sf, np.inf)
+    sec_k = np.argmin(masked, axis=1)
+    second = masked[rows, sec_k]
+    cm = Sf[rows, np.maximum(k - 1, 0)]
+    cp = Sf[rows, np.minimum(k + 1, length - 1)]
+    denom = cm - 2.0 * best + cp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = np.where(np.isfinite(denom) & (denom > 0) & (k > 0) & (k < length - 1), 0.5 * (cm - cp) / denom, 0.0)
+    return k, np.clip(off, -0.5, 0.5), best, second, sec_k
+
+
+def _refine_affine(L: np.ndarray, R: np.ndarray, xy: np.ndarray, shift: np.ndarray, weights: np.ndarray, r: int,
+                   iterations: int, max_slope: float = 0.5):
+    """Gauss-Newton on shift and disparity slopes maximising the weighted zero-mean NCC, all points at once.
+
+    As :func:`_refine`, but the right window is sampled at ``x + s + a dx + b dy`` (``dx``, ``dy`` the
+    pixel's offset in the window): a plane seen by both cameras maps a small window by such a
+    horizontal shear (the disparity of a plane is affine in the image), so a slanted surface is
+    matched without the fronto-parallel bias of a square window. ``a`` and ``b`` start at 0 and are
+    kept within ``+-max_slope`` px/px; a small damping keeps the 3x3 steps well posed on weak texture.
+
+    Returns:
+        refined shift (M,), NCC at it (M,), converged (M,) bool (shift within 1 px of the start).
+    """
+    m = xy.shape[0]
+    offs = np.arange(-r, r + 1, dtype=np.float64)
+    dx, dy = (a.reshape(1, -1) for a in np.meshgrid(offs, offs))  # (1, P)
+    px = xy[:, 0, None] + dx
+    py = xy[:, 1, None] + dy
+    sw = np.sqrt(weights.astype(np.float64))
+    tpl = _zero_mean(_bilinear(L, px, py), weights) * sw
+    tpl /= np.linalg.norm(tpl, axis=1, keepdims=True) + 1e-12
+    p = np.zeros((m, 3))
+    p[:, 0] = shift
+    basis = (np.ones_like(dx), dx / max(r, 1), dy / max(r, 1))  # slopes scaled to the window's half side
+    damping = 1e-3
+    for _ in range(iterations):
+        qx = px + p[:, 0, None] + (p[:, 1, None] * basis[1] + p[:, 2, None] * basis[2])
+        value, grad = _bilinear(R, qx, py, with_dx=True)
+        zc = _zero_mean(value, weights) * sw
+        nrm = np.linalg.norm(zc, axis=1, keepdims=True) + 1e-12
+        zn = zc / nrm
+        J = np.empty((m, dx.shape[1], 3))
+        for j, b in enumerate(basis):
+            g = _zero_mean(grad * b, weights) * sw
+            J[:, :, j] = g / nrm - zn * np.sum(zn * g, axis=1, keepdims=True) / nrm
+        resid = zn - tpl
+        H = np.einsum("mpi,mpj->mij", J, J)
+        H += damping * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(3) + 1e-12 * np.eye(3)
+        step = -np.linalg.solve(H, np.einsum("mpi,mp->mi", J, resid)[..., None])[..., 0]
+        p += np.clip(step, -0.5, 0.5)
+        p[:, 1:] = np.clip(p[:, 1:], -max_slope * r, max_slope * r)
+    qx = px + p[:, 0, None] + (p[:, 1, None] * basis[1] + p[:, 2, None] * basis[2])
+    zc = _zero_mean(_bilinear(R, qx, py), weights) * sw
+    ncc = np.sum(zc * tpl, axis=1) / (np.linalg.norm(zc, axis=1) + 1e-12)
+    conv = np.all(np.isfinite(p), axis=1) & (np.abs(p[:, 0] - shift) <= 1.0)
+    return p[:, 0], ncc, conv

@@ -51,31 +51,37 @@ def test_motorcycle_against_ground_truth(motorcycle):
     z = triangulate(uv, right_uv, rig)[:, 2]
     err = np.abs(z - z_gt) / z_gt
     matched = np.isfinite(err)
-    # measured with the defaults (grey input): matched 0.751, within 1 % 0.672, wrong > 5 % 0.023,
-    # median disparity error 0.148 px
-    assert matched.mean() > 0.70
-    assert (err <= 0.01).mean() > 0.62
-    assert (err > 0.05).mean() < 0.035
+    # measured with the defaults (grey input): matched 0.859, within 1 % 0.756, wrong > 5 % 0.031,
+    # median disparity error 0.119 px (aggregation="none": 0.751, 0.671, 0.023, 0.148 px); these points
+    # include occluded pixels, which the Middlebury benchmark leaves out
+    assert matched.mean() > 0.82
+    assert (err <= 0.01).mean() > 0.72
+    assert (err > 0.05).mean() < 0.04
     d_err = np.abs((uv[:, 0] - right_uv[:, 0]) - d_gt)
-    assert np.nanmedian(d_err) < 0.2  # sub-pixel
+    assert np.nanmedian(d_err) < 0.15  # sub-pixel
     assert np.all(np.isfinite(score[matched])) and np.all(np.abs(score[matched]) <= 1)
     assert np.all(np.isnan(score[~matched])) and np.all(np.isnan(right_uv[~matched]))
     assert np.all(np.abs(right_uv[matched, 1] - uv[matched, 1]) < 1e-9)  # rectified rig: same row
-    assert elapsed < 10.0  # 2000 points; about 0.8 s of CPU
+    assert elapsed < 20.0  # 2000 points; about 3.2 s of CPU (0.7 s with aggregation="none")
 
 
-def test_refusals_beat_no_refusals(motorcycle):
+@pytest.mark.parametrize("aggregation, wrong_kept, matched_kept", [("sgm", 0.45, 0.85), ("none", 0.2, 0.65)])
+def test_refusals_beat_no_refusals(motorcycle, aggregation, wrong_kept, matched_kept):
     """The refusals remove wrong matches far more than right ones."""
     left, right, disp, rig = motorcycle
     uv = _textured_points(cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), disp, 800, seed=3)
     d_gt = disp[uv[:, 1].astype(int), uv[:, 0].astype(int)]
-    loose = StereoMatcher(rig, min_score=-1, max_ambiguity=1.0, lr_tolerance=1e9).match_detailed(left, right, uv)
-    strict = StereoMatcher(rig).match_detailed(left, right, uv)
+    loose = StereoMatcher(rig, min_score=-1, max_ambiguity=1.0, lr_tolerance=1e9,
+                          aggregation=aggregation).match_detailed(left, right, uv)
+    strict = StereoMatcher(rig, aggregation=aggregation).match_detailed(left, right, uv)
     wrong_loose = np.abs(loose.disparity - d_gt) > 3
     wrong_strict = np.abs(strict.disparity - d_gt) > 3
-    # measured: 119 wrong of 745 without refusals, 16 of 591 with them
-    assert wrong_strict.sum() < 0.2 * wrong_loose.sum()
-    assert strict.matched.sum() > 0.65 * loose.matched.sum()
+    # measured: sgm 77 wrong of 763 without refusals, 28 of 684 with them (the aggregation alone
+    # already removes a third of the row search's wrong matches); none 119 of 745, 16 of 591
+    assert wrong_strict.sum() < wrong_kept * wrong_loose.sum()
+    assert strict.matched.sum() > matched_kept * loose.matched.sum()
+    assert np.all(np.isfinite(strict.ambiguity[strict.matched]))
+    assert np.all(strict.ambiguity[strict.matched] <= 0.9)
 
 
 def _render_plane(rig, z, texture, ss=1):
