@@ -22,11 +22,11 @@ depth ``f B / (d_gt + doffs)``. Reported, as fractions of **all** sampled points
   * ``within_1pct``: matched and ``|Z - Z_gt| <= 0.01 Z_gt``,
   * ``wrong_5pct``: matched and ``|Z - Z_gt| > 0.05 Z_gt``.
 
-Methods: ``polenet`` (``match_points`` with its defaults: adaptive support weights, 11x11,
-0.5 m .. inf depth range), ``polenet-range`` (the same with the depth range of the scene's
-``vmin``/``vmax`` disparities, +-2 px), ``polenet-box`` (defaults but ``support="box"``: plain
-zero-mean NCC windows with polenet's sub-pixel refinement and refusals), ``polenet-slant``
-(defaults but ``slant=True``: the best 5 peaks re-scored with sheared windows),
+Methods: ``polenet`` (``match_points`` with its defaults: semi-global census aggregation, adaptive
+support weights, 11x11, 0.5 m .. inf depth range), ``polenet-range`` (the same with the depth range of
+the scene's ``vmin``/``vmax`` disparities, +-2 px), ``polenet-box`` (defaults but ``support="box"``:
+plain zero-mean NCC windows in the refinement and the score), ``polenet-row``
+(defaults but ``aggregation="none"``: the plain NCC row search, the matcher before aggregation),
 ``sgbm`` (``cv2.StereoSGBM``, 5x5 blocks, P1/P2 = 8/32 x 3 x 25, uniqueness 10, range from
 ``ndisp``), ``ncc`` (plain ``cv2.matchTemplate`` TM_CCOEFF_NORMED, 11x11, integer argmax over the
 ``ndisp`` range, no refusal).
@@ -137,9 +137,9 @@ def run_scene(scene: Path, n_points: int, seed: int, texture: float) -> dict:
     out["polenet-box"] = score(triangulate(uv, right_uv, rig)[:, 2], z_gt)
 
     t0 = time.perf_counter()
-    right_uv, _ = match_points(left, right, uv, rig, slant=True)
-    out["polenet_slant_seconds"] = time.perf_counter() - t0
-    out["polenet-slant"] = score(triangulate(uv, right_uv, rig)[:, 2], z_gt)
+    right_uv, _ = match_points(left, right, uv, rig, aggregation="none")
+    out["polenet_row_seconds"] = time.perf_counter() - t0
+    out["polenet-row"] = score(triangulate(uv, right_uv, rig)[:, 2], z_gt)
 
     num = int(math.ceil(ndisp / 16.0) * 16)
     block = 5
@@ -163,7 +163,7 @@ def run_scene(scene: Path, n_points: int, seed: int, texture: float) -> dict:
     return out
 
 
-METHODS = ("polenet", "polenet-range", "polenet-box", "polenet-slant", "sgbm", "ncc")
+METHODS = ("polenet", "polenet-range", "polenet-box", "polenet-row", "sgbm", "ncc")
 
 
 def main(argv: list[str] | None = None) -> int:
