@@ -472,6 +472,10 @@ class StereoMatcher:
             if self.refine_iterations:
                 fn = _refine_affine if self.refine_slopes else _refine
                 refined, ncc, conv = fn(Lr, Rr, xy[idx], shift[idx], weights[idx], r, self.refine_iterations)
+                if self.refine_slopes and not conv.all():  # slopes ill-posed (weak texture): shift alone
+                    j = np.flatnonzero(~conv)
+                    refined[j], ncc[j], conv[j] = _refine(Lr, Rr, xy[idx[j]], shift[idx[j]], weights[idx[j]], r,
+                                                          self.refine_iterations)
                 shift[idx[conv]] = refined[conv]
                 score[idx] = ncc
                 reason[idx[~conv]] = Refusal.REFINEMENT
@@ -801,20 +805,26 @@ def _census(img: np.ndarray, rows: np.ndarray, half_w: int, half_h: int) -> np.n
     (centre excluded, row-major) is darker than the centre; borders are replicated.
     """
     h, w = img.shape
+    if img.dtype == np.float32 and img.size and float(img.max()) < 2047.0 and float(img.min()) >= 0.0:
+        img = np.rint(img * 16.0).astype(np.int16)  # 1/16 grey level is below any noise; half the memory
     pad = cv2.copyMakeBorder(img, half_h, half_h, half_w, half_w, cv2.BORDER_REPLICATE)
-    centre = pad[rows + half_h, half_w:half_w + w]
-    code = np.zeros((rows.size, w), np.uint64)
-    bit = np.uint64(0)
-    one = np.uint64(1)
+    bits = (2 * half_w + 1) * (2 * half_h + 1) - 1
+    if bits > 64:
+        raise ValueError(f"a census window of {bits} neighbours does not fit 64 bits")
+    centre = np.ascontiguousarray(pad[rows + half_h, half_w:half_w + w])
+    planes = np.zeros((8, rows.size, w), np.uint8)  # byte j of the code holds bits 8j .. 8j + 7
+    bit = 0
     for dy in range(-half_h, half_h + 1):
         band = pad[rows + half_h + dy]
         for dx in range(-half_w, half_w + 1):
             if dx == 0 and dy == 0:
                 continue
-            code |= (band[:, half_w + dx:half_w + dx + w] < centre).astype(np.uint64) << bit
-            bit += one
+            darker = cv2.compare(band[:, half_w + dx:half_w + dx + w], centre, cv2.CMP_LT)  # 255 or 0
+            byte, b = divmod(bit, 8)
+            cv2.bitwise_or(planes[byte], cv2.bitwise_and(darker, 1 << b), dst=planes[byte])
+            bit += 1
     out = np.zeros((h, w), np.uint64)
-    out[rows] = code
+    out[rows] = np.ascontiguousarray(planes.transpose(1, 2, 0)).view("<u8")[..., 0]
     return out
 
 
