@@ -77,9 +77,15 @@ def rgb_to_hsv_damped(image: torch.Tensor, chroma_floor: float = 0.0) -> torch.T
 
 
 def hsv_planes(image: torch.Tensor, eps: float = 1e-8) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """H, S, V as three ``(B, 1, H, W)`` planes, op for op kornia's formulas (bit-identical values),
-    without kornia's channel stack and with ``x - floor(x)`` in place of the float modulo: in the
-    exported graph this saves a Concat, a Split and an fmod per pixel (the inference path).
+    """H, S, V as three ``(B, 1, H, W)`` planes, with kornia's formulas (bit-identical values on
+    non-negative input), without kornia's channel stack and with ``x - floor(x)`` in place of the float
+    modulo: in the exported graph this saves a Concat, a Split and an fmod per pixel (the inference path).
+
+    The branches of kornia's hue (which channel is the maximum) are selected by multiplying with 0/1
+    masks, ``m * a + (1 - m) * b``, instead of ``torch.where``: exact (one term is a product with 0, the
+    other with 1) and about a third faster in onnxruntime, whose ``Where`` is not vectorised
+    (``benchmarks/perception_speed.py``: 28.7 -> 18.0 ms for a 494x768 pair, 2 threads). For the same
+    reason ``S = delta / (max + eps)``: where ``max`` is 0 so is ``delta`` (input >= 0), 0 either way.
 
     Args:
         image: ``(B, 3, H, W)`` RGB float in [0, 1].
@@ -90,13 +96,17 @@ def hsv_planes(image: torch.Tensor, eps: float = 1e-8) -> tuple[torch.Tensor, to
     max_rgb = torch.maximum(torch.maximum(r, g), b)
     min_rgb = torch.minimum(torch.minimum(r, g), b)
     deltac = max_rgb - min_rgb
-    s = deltac / torch.where(max_rgb == 0, torch.ones_like(max_rgb), max_rgb + eps)
-    deltac = torch.where(deltac == 0, torch.ones_like(deltac), deltac)
+    s = deltac / (max_rgb + eps)
+    deltac = deltac + (deltac == 0).to(deltac.dtype)  # 1 where grey (the hue numerator is 0 there)
     rc, gc, bc = max_rgb - r, max_rgb - g, max_rgb - b
-    h = torch.where((r >= g) & (r >= b), bc - gc, torch.where(g >= b, (rc - bc) + 2.0 * deltac, (gc - rc) + 4.0 * deltac))
+    is_r = ((r >= g) & (r >= b)).to(r.dtype)
+    is_g = (g >= b).to(r.dtype)
+    not_r = (gc - rc) + 4.0 * deltac  # blue is the maximum
+    not_r = is_g * ((rc - bc) + 2.0 * deltac) + (1.0 - is_g) * not_r
+    h = is_r * (bc - gc) + (1.0 - is_r) * not_r
     h = h / deltac / 6.0
     h = 2.0 * math.pi * (h - torch.floor(h))
-    h = h.masked_fill(h >= 2.0 * math.pi, 0.0)
+    h = h * (h < 2.0 * math.pi).to(h.dtype)  # 2π (rounding) -> 0, as kornia
     return h, s, max_rgb
 
 

@@ -59,8 +59,9 @@ def test_gradcheck():
 def test_planes_bit_identical_to_kornia(real_images):
     from polenet.perception.hsv import hsv_planes
 
-    img = torch.cat([to_tensor(real_images[0]), torch.rand(1, 3, 96, 128), torch.zeros(1, 3, 96, 128)])
-    img[2, :, :10] = 0.5  # grey
+    ties = torch.randint(0, 4, (1, 3, 96, 128), generator=torch.Generator().manual_seed(0)) / 3.0
+    img = torch.cat([to_tensor(real_images[0]), torch.rand(1, 3, 96, 128), torch.zeros(1, 3, 96, 128), ties])
+    img[2, :, :10] = 0.5  # grey; ties: every order of equal channels (the hue's branch selection)
     ref = kornia.color.rgb_to_hsv(img)
     h, s, v = hsv_planes(img)
     assert torch.equal(torch.cat([h, s, v], 1), ref)
