@@ -10,23 +10,28 @@ How it works, for a rig of any kind (unrectified, distorted):
    principal points chosen so that the image centres barely move). A rig that is already rectified
    and undistorted (Middlebury: ``R = I``, ``D = 0``, equal ``f`` and ``cy``) is used as it is, with no
    resampling.
-2. The left pixel is mapped into the rectified left image (exact, through the distortion model); the
-   template is sampled there with bilinear interpolation, and the search strip on the same rectified
-   row of the right image at the same fractional offset, so template and strip are resampled alike.
-3. The window's pixels are weighted by their colour likeness to the centre pixel and their distance
-   from it (adaptive support weights, Yoon & Kweon 2006), so that a window straddling a depth edge
-   is dominated by the surface of its centre; ``support="box"`` gives plain zero-mean NCC.
-4. The search range along the row comes from the depth range (``min_depth`` .. ``max_depth``), cut to
-   the image.
-5. Sub-pixel: a parabola through the NCC peak and its neighbours, then Gauss-Newton steps on the
-   continuous shift that maximise the same weighted NCC (no pixel locking).
-6. Refusals, each with a reason code (:class:`Refusal`): window off the image or outside the valid
+2. The left pixel is mapped into the rectified left image (exact, through the distortion model).
+   The search range along the row comes from the depth range (``min_depth`` .. ``max_depth``), cut
+   to the image.
+3. The integer match (``aggregation="sgm"``, the default): 9x7 census codes of the lightly smoothed
+   rectified images, Hamming costs, and Hirschmüller's (2008) semi-global aggregation along the 8
+   straight paths that end at the point (``path_length`` pixels each: for one pixel the recursion
+   only needs the costs along its own paths, so no dense cost volume is built); the least aggregated
+   cost wins. ``aggregation="none"`` instead takes the best NCC of the left window against every
+   right window of the row (the seeds' method; ``slant`` and ``symmetric`` re-score its peaks).
+4. Sub-pixel: a parabola through the costs, then Gauss-Newton on the continuous shift (and, with
+   ``refine_slopes``, the disparity's two slopes across the window) that maximise the zero-mean NCC,
+   with the window's pixels weighted by their colour likeness to the centre pixel and their
+   distance from it (adaptive support weights, Yoon & Kweon 2006; ``support="box"`` gives plain
+   weights). The score is that NCC.
+5. Refusals, each with a reason code (:class:`Refusal`): window off the image or outside the valid
    rectified area; flat texture (window standard deviation below ``min_texture`` of full scale);
-   correlation below ``min_score``; an ambiguous second peak (``(1 - best) / (1 - second) >
-   max_ambiguity`` or ``best - second < min_margin``); a failed left-right check (the right window,
-   matched back along the left row over the whole range, lands more than ``lr_tolerance`` pixels
-   from where it started).
-7. The rectified right position is mapped back to the original right image through the right
+   NCC below ``min_score``; an ambiguous second candidate (aggregated cost ratio ``best / second >
+   max_ambiguity``, or its NCC within ``min_margin`` of the match's; without aggregation
+   ``(1 - best) / (1 - second) > max_ambiguity`` on NCC peaks); a failed left-right check (the right
+   pixel, matched back along the left row over the whole range, lands more than ``lr_tolerance``
+   pixels from where it started); a refinement that wanders more than 1 px.
+6. The rectified right position is mapped back to the original right image through the right
    camera's distortion model.
 
 Frames and units: pixels ``[u, v]`` = ``[column, row]`` of the original images; depths in metres.
@@ -134,10 +139,11 @@ class StereoMatcher:
         min_texture: refuse windows whose grey standard deviation is below this fraction of full
             scale (0.01 = 2.55 grey levels in an 8-bit image).
         min_score: refuse a best correlation below this.
-        max_ambiguity: refuse when ``(1 - best) / (1 - second_peak)`` exceeds this (0 = never
+        max_ambiguity: refuse when the cost ratio best / second candidate exceeds this (aggregated
+            costs with ``aggregation="sgm"``, ``(1 - best NCC) / (1 - second NCC)`` without; 0 = never
             accept, 1 = never refuse on ambiguity).
-        min_margin: also refuse when the best correlation beats the second peak by less than this
-            (near-perfect correlations of a repeated pattern pass the ratio test on noise alone).
+        min_margin: also refuse when the match's NCC beats the second candidate's by less than this
+            (the copies of a repeated pattern pass a ratio test on noise alone).
         lr_tolerance: pixels; the right window matched back along the left row must land this close.
         refine_iterations: Gauss-Newton steps of the sub-pixel refinement (0 = parabola only).
         support: ``"adaptive"`` weighs each window pixel by its colour likeness to the centre pixel
@@ -153,6 +159,16 @@ class StereoMatcher:
         symmetric: with adaptive support, re-score the best few peaks of the row with symmetric
             weights (left weights times the right window's own colour weights); on skimage's Motorcycle
             +1 % matched at the same precision for 3.6 times the CPU time, hence off by default.
+            ``slant`` and ``symmetric`` apply to ``aggregation="none"`` only.
+        aggregation: ``"sgm"`` (semi-global aggregation of census costs, see the module's notes) or
+            ``"none"`` (best NCC along the row).
+        path_length: pixels of each of the 8 aggregation paths that end at the point.
+        penalties: ``(P1, P2)``, the aggregation's penalties for a 1-px disparity change and for a
+            larger one, in census bits (libSGM's defaults for a 9x7 census).
+        census_blur: standard deviation (pixels) of the Gaussian that smooths the images before the
+            census transform, against pixel noise; 0 for none.
+        refine_slopes: with aggregation, refine the disparity's horizontal and vertical slopes across
+            the window together with the shift (an affine window, for slanted surfaces).
 
     Raises:
         ValueError: for out-of-range arguments or a rig whose baseline is not horizontal.
@@ -509,7 +525,8 @@ def match_points(left_gray: np.ndarray, right_gray: np.ndarray, left_uv: object,
         rig: the calibrated rig.
         **options: the keyword arguments of :class:`StereoMatcher` (``window``, ``min_depth``,
             ``max_depth``, ``min_texture``, ``min_score``, ``max_ambiguity``, ``min_margin``, ``lr_tolerance``,
-            ``refine_iterations``).
+            ``refine_iterations``, ``support``, ``aggregation``, ``path_length``, ``penalties``,
+            ``census_blur``, ``refine_slopes``, ...).
 
     Returns:
         ``(right_uv, score)``: (N, 2) float64 pixels in the original right image and (N,) float64

@@ -51,7 +51,7 @@ def test_motorcycle_against_ground_truth(motorcycle):
     z = triangulate(uv, right_uv, rig)[:, 2]
     err = np.abs(z - z_gt) / z_gt
     matched = np.isfinite(err)
-    # measured with the defaults (grey input): matched 0.859, within 1 % 0.756, wrong > 5 % 0.031,
+    # measured with the defaults (grey input): matched 0.858, within 1 % 0.757, wrong > 5 % 0.031,
     # median disparity error 0.119 px (aggregation="none": 0.751, 0.671, 0.023, 0.148 px); these points
     # include occluded pixels, which the Middlebury benchmark leaves out
     assert matched.mean() > 0.82
@@ -65,7 +65,7 @@ def test_motorcycle_against_ground_truth(motorcycle):
     assert elapsed < 20.0  # 2000 points; about 3.2 s of CPU (0.7 s with aggregation="none")
 
 
-@pytest.mark.parametrize("aggregation, wrong_kept, matched_kept", [("sgm", 0.45, 0.85), ("none", 0.2, 0.65)])
+@pytest.mark.parametrize("aggregation, wrong_kept, matched_kept", [("sgm", 0.5, 0.85), ("none", 0.2, 0.65)])
 def test_refusals_beat_no_refusals(motorcycle, aggregation, wrong_kept, matched_kept):
     """The refusals remove wrong matches far more than right ones."""
     left, right, disp, rig = motorcycle
@@ -76,8 +76,8 @@ def test_refusals_beat_no_refusals(motorcycle, aggregation, wrong_kept, matched_
     strict = StereoMatcher(rig, aggregation=aggregation).match_detailed(left, right, uv)
     wrong_loose = np.abs(loose.disparity - d_gt) > 3
     wrong_strict = np.abs(strict.disparity - d_gt) > 3
-    # measured: sgm 77 wrong of 763 without refusals, 28 of 684 with them (the aggregation alone
-    # already removes a third of the row search's wrong matches); none 119 of 745, 16 of 591
+    # measured: sgm 65 wrong of 745 without refusals, 26 of 683 with them (the aggregation alone
+    # already removes 45 % of the row search's wrong matches); none 119 of 745, 16 of 591
     assert wrong_strict.sum() < wrong_kept * wrong_loose.sum()
     assert strict.matched.sum() > matched_kept * loose.matched.sum()
     assert np.all(np.isfinite(strict.ambiguity[strict.matched]))

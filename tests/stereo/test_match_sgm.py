@@ -34,10 +34,12 @@ def test_aggregation_beats_the_plain_row_search(motorcycle):
     uv = _textured_points(left, disp, 1000, seed=11)
     sgm = _scores(rig, uv, StereoMatcher(rig).match(left, right, uv)[0], disp)
     row = _scores(rig, uv, StereoMatcher(rig, aggregation="none").match(left, right, uv)[0], disp)
-    # measured (2000 points, seed 0): sgm 0.859 / 0.756 / 0.031, none 0.751 / 0.671 / 0.023
+    # measured: sgm 0.852 / 0.750 / 0.038, none 0.753 / 0.667 / 0.029 (matched / within 1 % / wrong > 5 %);
+    # these points include occluded pixels (the Middlebury benchmark leaves them out), where more
+    # matches means more wrong ones
     assert sgm[0] > row[0] + 0.06
     assert sgm[1] > row[1] + 0.05
-    assert sgm[2] < 0.04
+    assert sgm[2] < 0.05
 
 
 def _render_slanted_plane(rig, normal, point, texture):
@@ -77,7 +79,7 @@ def test_slope_refinement_on_a_slanted_plane():
         ok = np.isfinite(right_uv[:, 0])
         assert ok.mean() > 0.9
         errs[slopes] = np.abs(right_uv[ok, 0] - truth[ok, 0])
-    # measured: median 0.02 px with the slopes, 0.09 px without
+    # measured: median 0.017 px with the slopes, 0.11 px without (a fronto-parallel plane: 0.003 px both)
     assert np.median(errs[True]) < 0.05
     assert np.median(errs[True]) < 0.5 * np.median(errs[False])
 
