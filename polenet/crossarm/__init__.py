@@ -5,9 +5,11 @@ Frames and units as in INTERFACE.md: metres in the left camera frame, pixels of 
 from polenet.crossarm.detect import Arm2D, find_arm_2d, find_holes
 from polenet.crossarm.geometry import (
     arm_angle_range,
+    arm_angle_range_at,
     CrossarmMeasurement,
     epipolar_epsilon,
     epipolar_residuals,
+    face_model_holes,
     fit_line_3d,
     fit_plane_through_line,
     match_holes,
@@ -15,6 +17,6 @@ from polenet.crossarm.geometry import (
 )
 
 __all__ = [
-    "Arm2D", "arm_angle_range", "CrossarmMeasurement", "epipolar_epsilon", "epipolar_residuals", "find_arm_2d", "find_holes",
+    "Arm2D", "arm_angle_range", "arm_angle_range_at", "face_model_holes", "CrossarmMeasurement", "epipolar_epsilon", "epipolar_residuals", "find_arm_2d", "find_holes",
     "fit_line_3d", "fit_plane_through_line", "match_holes", "measure_crossarm",
 ]

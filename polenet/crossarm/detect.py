@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -32,11 +33,14 @@ _MIN_CIRCULARITY = 0.55
 # accepted blob area / expected hole area: a hole seen obliquely, or whose bore is lit, shows a
 # smaller dark opening than its diameter (measured on the synthetic scenes: down to ~0.15)
 _HOLE_AREA_RANGE = (0.08, 4.0)
+_MIN_HOLE_AREA_PX = 1.0            # a hole of 1-2 px (22 mm at 10-15 m) thresholds to a pixel or two
 _MIN_AREA_FOR_SHAPE = 8            # below this many pixels circularity says nothing
 _HOLE_SEARCH_EXTENSION = 0.15     # holes are looked for this fraction of the arm's length beyond its lines
 _PARALLEL_DEG = 4.0                # the arm's edge lines differ in image angle by less than this
-_CANDIDATE_GROUPS = 4              # longest line groups tried as the arm
+_CANDIDATE_GROUPS = 24             # longest line groups tried as the arm
 _GROUP_SPAN_FACES = 2.0            # height of the arm's line group, in front-face heights
+_MIN_BAND_FACES = 0.5              # an arm's band is at least this many face heights thick
+_MAX_ARM_LENGTHS = 1.5             # and its edge lines at most this many arm lengths long
 _MIN_BLACKHAT = 10.0              # grey levels (8-bit): a hole is at least this much darker
 
 
@@ -82,7 +86,9 @@ def _v_at(seg: np.ndarray, u: float) -> np.ndarray:
 def find_arm_2d(image: np.ndarray, pole: PoleSegment2D, depth_m: float | None, focal_px: float,
                 length_m: float, height_m: float, hole_diameter_m: float,
                 angle_range_deg: tuple[float, float] = (-_MAX_LINE_ANGLE_DEG, _MAX_LINE_ANGLE_DEG),
-                band_v_hint: tuple[float, float] | None = None) -> Arm2D | None:
+                band_v_hint: tuple[float, float] | None = None,
+                angle_range_at: Callable[[float, float], tuple[float, float] | None] | None = None
+                ) -> Arm2D | None:
     """Find the cross-arm of ``pole`` in one image, and its holes.
 
     Args:
@@ -98,6 +104,10 @@ def find_arm_2d(image: np.ndarray, pole: PoleSegment2D, depth_m: float | None, f
             predicts the range from the pole's 3D axis (:func:`arm_angle_range`).
         band_v_hint: ``(v, tolerance)``: the arm's row at the pole's image axis is expected within
             ``tolerance`` pixels of ``v`` (the right image's arm, transferred from the left one).
+        angle_range_at: ``(u, v) -> (lo, hi)``: the image angles an arm bolted to the pole at the axis
+            point ``[u, v]`` can have (from the pole's 3D axis, :func:`polenet.crossarm.geometry.
+            arm_angle_range_at`); a group of lines outside it is a cable or a roof line, not the arm.
+            ``None`` (no 3D pole): ``angle_range_deg`` alone.
 
     Returns:
         The :class:`Arm2D`, or ``None`` when no group of near-horizontal lines crosses the pole's upper
@@ -152,11 +162,12 @@ def find_arm_2d(image: np.ndarray, pole: PoleSegment2D, depth_m: float | None, f
         allowed = np.abs(v_axis - band_v_hint[0]) <= band_v_hint[1]
     angles = _line_angle_deg(lines)
     groups: dict[bytes, float] = {}
-    for v in v_axis[allowed]:
-        sel = (v_axis >= v) & (v_axis <= v + span) & allowed
-        # only lines parallel to the window's longest one (a cable crossing the arm is not an edge)
-        ref = angles[sel][int(np.argmax(lengths[sel]))]
-        sel &= np.abs(angles - ref) <= _PARALLEL_DEG
+    for k in np.flatnonzero(allowed):
+        # each line seeds a group: the lines parallel to it (a cable crossing the arm is not an edge)
+        # in the window of rows below it; seeding by every line, not by the window's longest, keeps
+        # the arm's short, pole-interrupted edges from being absorbed by a longer cable crossing them
+        sel = (v_axis >= v_axis[k]) & (v_axis <= v_axis[k] + span) & allowed
+        sel &= np.abs(angles - angles[k]) <= _PARALLEL_DEG
         groups.setdefault(sel.tobytes(), float(lengths[sel].sum()))
     if not groups:
         return None
@@ -167,14 +178,43 @@ def find_arm_2d(image: np.ndarray, pole: PoleSegment2D, depth_m: float | None, f
     blackhat = hole_blackhat(gray, hole_px)
     for key, score in ranked:
         sel = np.frombuffer(key, dtype=bool)
+        if not _arm_shaped(lines[sel], v_axis[sel], face_px, arm_px):
+            continue
+        if angle_range_at is not None:
+            rng = angle_range_at(axis_u, 0.5 * float(v_axis[sel].min() + v_axis[sel].max()))
+            ang = float(np.average(angles[sel], weights=lengths[sel]))
+            if rng is not None and not (rng[0] <= ang <= rng[1]):
+                continue
         cand = _band_and_holes(gray, lines[sel], v_axis[sel], lengths[sel], axis_u, pole_w, face_px,
                                arm_px, hole_px, blackhat)
         rank = (len(cand[3]), score)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("group %s: %d holes, length %.0f", np.round(lines[sel]).astype(int).tolist(), len(cand[3]), score)
         if best is None or rank > best[0]:
             best = (rank, sel, cand)
+    if best is None:
+        return None
     _, sel, (band_line, bbox, mid_v, holes, areas) = best
     group = lines[sel]
     return Arm2D(bbox, group, band_line, holes, areas, hole_px, face_px, np.array([axis_u, mid_v]))
+
+
+def _arm_shaped(group: np.ndarray, v_axis: np.ndarray, face_px: float, arm_px: float) -> bool:
+    """Whether a group of parallel edge lines can be the two sides of an arm.
+
+    The arm is a bar of square section (``height_m`` = ``depth_m``), so from any side its image is a band
+    at least one face height tall (``face_px``, from the spec and the pole's depth) between two edges:
+    a single edge (a horizon, a roof line, a cable's two edges a pixel or two apart) is not an arm. The
+    band's thickness is measured at the pole's axis column, across the band; half a face height is
+    required (a face seen from below foreshortens, the bottom face then adds its own height). Its lines
+    cannot be much longer than the arm (``length_m`` at the pole's depth; 1.5 x for a near end seen
+    closer than the pole).
+    """
+    ang = np.radians(np.median(_line_angle_deg(group)))
+    thickness = float(np.ptp(v_axis)) * abs(math.cos(ang))
+    d = np.array([math.cos(ang), math.sin(ang)])
+    along = np.concatenate([group[:, :2] @ d, group[:, 2:] @ d])
+    return thickness >= max(1.5, _MIN_BAND_FACES * face_px) and float(np.ptp(along)) <= _MAX_ARM_LENGTHS * arm_px
 
 
 def _band_and_holes(gray: np.ndarray, group: np.ndarray, vg: np.ndarray, lengths: np.ndarray, axis_u: float,
@@ -268,7 +308,7 @@ def find_holes(gray: np.ndarray, bbox: tuple[int, int, int, int], band_line: np.
     centres, areas = [], []
     for i in range(1, n):
         area = int(stats[i, cv2.CC_STAT_AREA])
-        if not (max(2.0, _HOLE_AREA_RANGE[0] * expected_area) <= area <= _HOLE_AREA_RANGE[1] * expected_area + 2):
+        if not (max(_MIN_HOLE_AREA_PX, _HOLE_AREA_RANGE[0] * expected_area) <= area <= _HOLE_AREA_RANGE[1] * expected_area + 2):
             continue
         # work in the blob's box, one pixel wider (grown) and a ring radius wider (surround test)
         bx, by = int(stats[i, cv2.CC_STAT_LEFT]), int(stats[i, cv2.CC_STAT_TOP])

@@ -37,6 +37,8 @@ __all__ = [
     "fit_plane_through_line",
     "measure_crossarm",
     "arm_angle_range",
+    "arm_angle_range_at",
+    "face_model_holes",
 ]
 
 log = logging.getLogger(__name__)
@@ -51,6 +53,7 @@ _MIN_FACE_VIEW_COS = 0.17   # |cos| of the angle between view ray and face norma
 _MOUNTING_SIGMA_DEG = 2.0   # how far an arm's face may be from parallel to the pole's axis (1 sigma)
 _MAX_STEREO_SIGMA_DEG = 3.0  # a stereo face plane alone is used when at least this certain
 _MAX_STEREO_SIGMA_FUSE_DEG = 1.0  # a stereo face plane less certain than this is not fused
+_MODEL_SIGMA_M = 0.005     # the mounting model's own error (arm depth, a bolt's seat), 1 sigma
 _MATCH_WINDOW_PX = 9.0       # NCC window side assumed for the face points' error correlation (match_points' default is now 11)
 
 
@@ -326,6 +329,102 @@ def _face_points(arm: Arm2D, holes_left: np.ndarray, step_px: float) -> np.ndarr
     return pts[far & inside]
 
 
+def _left_rays(uv: np.ndarray, rig: StereoRig) -> np.ndarray:
+    """(N, 3) rays ``[x, y, 1]`` of left pixels (undistorted, normalised), left camera frame."""
+    n = cv2.undistortPoints(np.ascontiguousarray(np.asarray(uv, np.float64).reshape(-1, 1, 2)), rig.K1, rig.D1,
+                            criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+    return np.c_[n, np.ones(len(n))]
+
+
+def _radius_at(seg: PoleSegment2D, point: np.ndarray, rig: StereoRig) -> float | None:
+    """The pole's radius at the 3D axis point ``point`` (left frame): the mean distance from it to the
+    planes back-projected from the left segment's two silhouette edges (each tangent to the pole; for a
+    cone the distance is ``r cos(half-angle)``, 1e-4 relative for these poles). ``None`` without both edges."""
+    if seg.left_edge is None or seg.right_edge is None:
+        return None
+    uv = cv2.projectPoints(point.reshape(1, 3), np.zeros(3), np.zeros(3), rig.K1, rig.D1)[0].reshape(2)
+    dists = []
+    for edge in (seg.left_edge, seg.right_edge):
+        vs = np.array([uv[1] - 20.0, uv[1] + 20.0])
+        us = np.array([edge.u_at(v) for v in vs])
+        if not np.all(np.isfinite(us)):
+            return None
+        r = _left_rays(np.c_[us, vs], rig)
+        m = np.cross(r[0], r[1])
+        dists.append(abs(float(m @ point)) / float(np.linalg.norm(m)))
+    return float(np.mean(dists))
+
+
+def face_model_holes(holes_left: np.ndarray, band_direction: np.ndarray, seg: PoleSegment2D,
+                     pole: PoleMeasurement, rig: StereoRig, depth_m: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """3D holes from the left image alone, the pole's 3D axis and the mounting (no disparity).
+
+    The arm is bolted across its pole: its axis ``a`` is perpendicular to the pole's axis ``u`` and its
+    front face is the plane of normal ``n`` (perpendicular to ``u`` and ``a``) at ``r + depth_m`` from the
+    pole's axis, ``r`` the pole's radius at the arm's height. The holes' image line back-projects to a
+    plane through the left camera centre with normal ``m`` that contains the arm's axis, so
+    ``a = u x m`` and ``n`` is ``m`` projected perpendicular to ``u`` (towards the cameras). Each hole is
+    its left ray's intersection with the front face. The depth error of a hole is then that of the pole
+    along ``n`` (a few millimetres where a hole's disparity error is decimetres, at 10-15 m), plus the
+    radius error.
+
+    Args:
+        holes_left: (N, 2) left hole pixels, N >= 1.
+        band_direction: (2,) image direction of the arm's band (from its edge lines), pixels.
+        seg, pole: the pole's left segment and 3D measurement (``position`` and ``axis`` set).
+        rig: the stereo rig (left intrinsics).
+        depth_m: the spec's arm depth (the front face's distance from the pole's surface).
+
+    Returns:
+        ``(points (N, 3), axis (3,), normal (3,), center (3,), radius)``, or ``None`` when the geometry is
+        degenerate (the holes' plane contains the pole's axis).
+    """
+    up = pole.axis / np.linalg.norm(pole.axis)
+    mid = holes_left.mean(0)
+    d = np.asarray(band_direction, np.float64) / np.linalg.norm(band_direction)
+    if len(holes_left) >= 2 and np.ptp(holes_left[:, 0]) > 0:
+        # the holes' own direction where they are spread widely; the band's otherwise
+        c0 = holes_left - mid
+        dh = np.linalg.svd(c0, full_matrices=False)[2][0]
+        if float(np.ptp(c0 @ dh)) > 20.0:
+            d = dh if dh @ d >= 0 else -dh
+    rays2 = _left_rays(np.stack([mid - 10.0 * d, mid + 10.0 * d]), rig)
+    m = np.cross(rays2[0], rays2[1])
+    m /= np.linalg.norm(m)
+    n = m - (m @ up) * up
+    if np.linalg.norm(n) < 0.17 or abs(m @ up) < 1e-3:
+        return None
+    n /= np.linalg.norm(n)
+    p0 = pole.position
+    if n @ p0 > 0:
+        n = -n
+    a = np.cross(up, n)
+    if a[0] < 0:
+        a = -a
+    r = 0.5 * float(pole.diameter) if pole.diameter is not None else None
+    center = None
+    for _ in range(3):
+        if r is None:
+            return None
+        # the arm's centre: on the pole's axis offset by (r + depth) n, and in the plane m . X = 0
+        t = -(m @ p0 + (r + depth_m) * (m @ n)) / (m @ up)
+        foot = p0 + t * up
+        center = foot + (r + depth_m) * n
+        r_new = _radius_at(seg, foot, rig)
+        if r_new is None or not math.isfinite(r_new):
+            break
+        r = r_new
+    rays = _left_rays(holes_left, rig)
+    den = rays @ n
+    if np.any(np.abs(den) < 1e-6):
+        return None
+    lam = (n @ center) / den
+    if np.any(lam <= 0):
+        return None
+    return rays * lam[:, None], a, n, center, r
+
+
 def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: StereoRig | None,
                      left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, pole: PoleMeasurement | None,
                      spec: PoleSpec, tol_px: float = 2.0, stereo_face: bool = False
@@ -359,8 +458,15 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
     if rig is not None and pole is not None:
         rng_left = arm_angle_range(pole, rig.K1, rig.D1, np.eye(3), np.zeros(3), rig.image_size) or rng_left
         rng_right = arm_angle_range(pole, rig.K2, rig.D2, rig.R, rig.T, rig.image_size) or rng_right
+    at_left = at_right = None
+    if rig is not None and pole is not None and pole.position is not None and pole.axis is not None:
+        def at_left(u, v):
+            return arm_angle_range_at(pole, rig.K1, rig.D1, np.eye(3), np.zeros(3), rig.image_size, np.array([u, v]))
+
+        def at_right(u, v):
+            return arm_angle_range_at(pole, rig.K2, rig.D2, rig.R, rig.T, rig.image_size, np.array([u, v]))
     left = find_arm_2d(left_bgr, left_seg, z, f_left, arm_spec.length_m, arm_spec.height_m,
-                       arm_spec.hole_diameter_m, rng_left)
+                       arm_spec.hole_diameter_m, rng_left, angle_range_at=at_left)
     if left is None:
         return None
     if not len(left.holes):
@@ -382,22 +488,93 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
             # the row of the right band where its line crosses the right pole's axis column
             hint = (float(uv[1, 1]), float(np.ptp(uv[:, 1]) + 1.5 * left.face_height_px + 4.0))
         right = find_arm_2d(right_bgr, right_seg, z, float(rig.K2[0, 0]), arm_spec.length_m,
-                            arm_spec.height_m, arm_spec.hole_diameter_m, rng_right, hint)
+                            arm_spec.height_m, arm_spec.hole_diameter_m, rng_right, hint, angle_range_at=at_right)
     out = CrossarmMeasurement(left=left, right=right, nuts=[None] * len(arm_spec.nut_offsets_m))
     out.extra = {"holes_left": int(len(left.holes)), "holes_right": 0 if right is None else int(len(right.holes))}
-    if right is None or rig is None:
+    if rig is None:
         return out
-    depth_range = (0.5, 60.0) if z is None else (0.6 * z, 1.3 * z + 0.5)
-    hint = None if z is None else z - (0.5 * (pole.diameter or 0.0) + arm_spec.depth_m)
-    pairs = match_holes(left.holes, right.holes, rig, depth_range, hint, tol_px)
-    if not pairs:
+    pairs = []
+    if right is not None:
+        depth_range = (0.5, 60.0) if z is None else (0.6 * z, 1.3 * z + 0.5)
+        hint = None if z is None else z - (0.5 * (pole.diameter or 0.0) + arm_spec.depth_m)
+        pairs = match_holes(left.holes, right.holes, rig, depth_range, hint, tol_px)
+    stereo_xyz: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    if pairs:
+        li = [i for i, _ in pairs]
+        ri = [j for _, j in pairs]
+        xyz_s = triangulate(left.holes[li], right.holes[ri], rig)
+        for k, (i, j) in enumerate(pairs):
+            if np.all(np.isfinite(xyz_s[k])):
+                stereo_xyz[i] = (xyz_s[k], right.holes[j])
+    model = None
+    if pole is not None and pole.position is not None and pole.axis is not None:
+        band_dir = np.array([left.band_line[1], -left.band_line[0]])
+        model = face_model_holes(left.holes, band_dir, left_seg, pole, rig, arm_spec.depth_m)
+    out.extra["holes_matched"] = len(stereo_xyz)
+    if not stereo_xyz and model is None:
         return out
-    li = [i for i, _ in pairs]
-    ri = [j for _, j in pairs]
-    xyz = triangulate(left.holes[li], right.holes[ri], rig)
+    # The holes' 3D points. With the mounting model (the pole's 3D axis known) each hole is its left
+    # ray's intersection with the front face's plane n . X = c: the normal from the model, the offset
+    # c from the model (sigma: the pole's position along n, doubled for the radius, and the model's
+    # own 5 mm) and from the stereo-matched holes (each c_i = n . X_i, sigma its stereo depth error
+    # Z^2 0.25 px / (f B) projected on n), fused by inverse variance. One plane offset from all holes
+    # averages their disparity noise (at 10-15 m one hole's is decimetres); stereo offsets more than
+    # 3 sigma from the model's say the pole's 3D is off: the stereo holes alone are then kept.
+    rays = _left_rays(left.holes, rig)
+    plane = None
+    if model is not None:
+        pts_m, _, n_m, center_m, _ = model
+        cov = pole.position_cov if pole.position_cov is not None else np.zeros((3, 3))
+        c_model = float(n_m @ center_m)
+        s_model = math.sqrt(2.0 * max(float(n_m @ cov @ n_m), 0.0) + _MODEL_SIGMA_M ** 2)
+        plane = (c_model, s_model)
+        if stereo_xyz:
+            idx = np.array(sorted(stereo_xyz))
+            xs = np.array([stereo_xyz[i][0] for i in idx])
+            ru = rays[idx] / np.linalg.norm(rays[idx], axis=1, keepdims=True)
+            ci = xs @ n_m
+            si = (xs[:, 2] ** 2 * 0.25 / (rig.focal_px * rig.baseline)) / ru[:, 2] * np.abs(ru @ n_m)
+            med = float(np.median(ci))
+            good = np.abs(ci - med) <= 3.0 * np.maximum(si, 1e-4)
+            wgt = 1.0 / np.maximum(si[good], 1e-4) ** 2
+            c_st, s_st = float(np.sum(wgt * ci[good]) / wgt.sum()), float(1.0 / math.sqrt(wgt.sum()))
+            out.extra["face_offset_model_m"], out.extra["face_offset_stereo_m"] = c_model, c_st
+            # the model's normal is that of the pole's 3D axis: a wrong axis tilts the plane, and the
+            # holes' offsets then drift along the arm beyond their noise (chi-square per degree of
+            # freedom over 3, at least 3 holes)
+            chi2 = float(np.sum(((ci[good] - c_st) / np.maximum(si[good], 1e-4)) ** 2))
+            dof = int(good.sum()) - 1
+            out.extra["face_offset_chi2_dof"] = chi2 / dof if dof > 0 else None
+            tilted = dof >= 2 and chi2 / dof > 3.0
+            if not tilted and abs(c_st - c_model) <= 3.0 * math.hypot(s_st, s_model):
+                w_m, w_s = 1.0 / s_model**2, 1.0 / s_st**2
+                plane = ((w_m * c_model + w_s * c_st) / (w_m + w_s), 1.0 / math.sqrt(w_m + w_s))
+            else:
+                log.info("stereo holes put the front face %.3f m from the mounting model's (chi2/dof %.1f): "
+                         "model not used", c_st - c_model, chi2 / dof if dof > 0 else float("nan"))
+                plane = None
+    li, xyz_l, right_uv = [], [], []
+    n_model_only = 0
+    for i in range(len(left.holes)):
+        if plane is not None:
+            den = float(rays[i] @ n_m)
+            lam = plane[0] / den if abs(den) > 1e-6 else float("nan")
+            if not (math.isfinite(lam) and lam > 0):
+                continue
+            xyz_i = rays[i] * lam
+            n_model_only += int(i not in stereo_xyz)
+        elif i in stereo_xyz:
+            xyz_i = stereo_xyz[i][0]
+        else:
+            continue                      # neither matched nor placed by the mounting: no 3D
+        li.append(i)
+        xyz_l.append(xyz_i)
+        right_uv.append(stereo_xyz[i][1] if i in stereo_xyz else None)
+    out.extra["holes_model_only"] = n_model_only
+    xyz = np.array(xyz_l).reshape(-1, 3)
     ok = np.all(np.isfinite(xyz), 1)
     for k in np.flatnonzero(ok):
-        out.holes.append({"left": left.holes[li[k]], "right": right.holes[ri[k]], "position": xyz[k]})
+        out.holes.append({"left": left.holes[li[k]], "right": right_uv[k], "position": xyz[k]})
     if ok.sum() < _MIN_HOLES_FOR_LINE:
         return out
     pts = xyz[ok]
@@ -419,6 +596,16 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
     if pole is not None and pole.position is not None and pole.axis is not None:
         out.center = _closest_point_on_line(c, d, pole.position, pole.axis)
     if out.center is not None:
+        # the spec's nut offsets are measured from the centre hole, the one in front of the pole's
+        # axis: where a hole lies within the pole's radius of the axis' foot (other holes are farther:
+        # they are on the arm beyond the pole) it is the centre, measured, rather than the foot of a
+        # pole axis whose lateral error is centimetres
+        r_tol = 0.5 * float(pole.diameter) if pole.diameter is not None else 0.0
+        along = (pts - out.center) @ d
+        k = int(np.argmin(np.abs(along))) if len(along) else -1
+        if k >= 0 and abs(float(along[k])) <= r_tol:
+            out.center = out.center + float(along[k]) * d
+            out.extra["center_from_hole"] = True
         out.nuts = [out.center + o * d for o in arm_spec.nut_offsets_m]
     # the front face's plane through the holes' line, from stereo-matched points on the face
     view = c / np.linalg.norm(c)
@@ -426,7 +613,7 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
     stereo_normal, stereo_sigma = None, None
     step = max(2.0, 0.15 * left.face_height_px)
     face_uv = _face_points(left, holes_left, step_px=step)
-    if stereo_face and len(face_uv) >= _MIN_FACE_POINTS:
+    if stereo_face and right_bgr is not None and len(face_uv) >= _MIN_FACE_POINTS:
         ruv, score = match_points(left_bgr, right_bgr, face_uv, rig)
         good = np.all(np.isfinite(ruv), 1)
         fxyz = triangulate(face_uv[good], ruv[good], rig) if good.any() else np.zeros((0, 3))
@@ -491,8 +678,36 @@ def _fuse_normals(stereo: np.ndarray | None, stereo_sigma: float | None, mountin
     return out
 
 
+def arm_angle_range_at(pole: PoleMeasurement, K: np.ndarray, D: np.ndarray, R: np.ndarray, T: np.ndarray,
+                       image_size: tuple[int, int], uv: np.ndarray, max_yaw_deg: float = 40.0,
+                       margin_deg: float = 5.0) -> tuple[float, float] | None:
+    """Image angles an arm bolted to the pole where the camera sees the pole's axis at pixel ``uv``.
+
+    The camera's ray through ``uv`` meets (comes closest to) the pole's 3D axis at one height; the
+    arm there is perpendicular to the axis, turned by at most ``max_yaw_deg`` from facing the left
+    camera: the range of its image angles (see :func:`arm_angle_range`, which takes all heights),
+    widened by ``margin_deg``. ``None`` when the ray is parallel to the axis or without a 3D pole.
+    """
+    if pole is None or pole.position is None or pole.axis is None:
+        return None
+    R = np.asarray(R, np.float64)
+    T = np.asarray(T, np.float64).reshape(3)
+    x = cv2.undistortPoints(np.asarray(uv, np.float64).reshape(1, 1, 2), K, D,
+                            criteria=_UNDISTORT_CRITERIA).reshape(2)
+    origin = -R.T @ T                                   # the camera's centre in the left frame
+    ray = R.T @ np.r_[x, 1.0]
+    ray /= np.linalg.norm(ray)
+    up = pole.axis / np.linalg.norm(pole.axis)
+    p = _closest_point_on_line(pole.position, up, origin, ray)
+    if p is None:
+        return None
+    return arm_angle_range(pole, K, D, R, T, image_size, max_yaw_deg, margin_deg,
+                           heights=np.array([float((p - pole.position) @ up)]), widen_to_default=False)
+
+
 def arm_angle_range(pole: PoleMeasurement, K: np.ndarray, D: np.ndarray, R: np.ndarray, T: np.ndarray,
-                    image_size: tuple[int, int], max_yaw_deg: float = 40.0, margin_deg: float = 5.0
+                    image_size: tuple[int, int], max_yaw_deg: float = 40.0, margin_deg: float = 5.0,
+                    heights: np.ndarray | None = None, widen_to_default: bool = True
                     ) -> tuple[float, float] | None:
     """Image angles an arm bolted to this pole can have in one camera, degrees in (-90, 90].
 
@@ -508,7 +723,8 @@ def arm_angle_range(pole: PoleMeasurement, K: np.ndarray, D: np.ndarray, R: np.n
     w, h = image_size
     rvec = cv2.Rodrigues(np.asarray(R, np.float64))[0]
     tvec = np.asarray(T, np.float64).reshape(3, 1)
-    heights = np.arange(-1.0, 6.01, 0.5)
+    if heights is None:
+        heights = np.arange(-1.0, 6.01, 0.5)
     yaws = np.radians(np.linspace(-max_yaw_deg, max_yaw_deg, 9))
     p = pole.position[None, :] + heights[:, None] * up[None, :]            # (S, 3) axis points
     to_cam = -p - ((-p) @ up)[:, None] * up[None, :]
@@ -535,8 +751,9 @@ def arm_angle_range(pole: PoleMeasurement, K: np.ndarray, D: np.ndarray, R: np.n
     angles = np.array(angles)
     # the range around the horizontal: angles near +-90 would wrap; arms are never seen vertical here
     lo, hi = float(angles.min()) - margin_deg, float(angles.max()) + margin_deg
-    lo = min(lo, -_DEFAULT_ANGLE_DEG)
-    hi = max(hi, _DEFAULT_ANGLE_DEG)
+    if widen_to_default:
+        lo = min(lo, -_DEFAULT_ANGLE_DEG)
+        hi = max(hi, _DEFAULT_ANGLE_DEG)
     return max(lo, -60.0), min(hi, 60.0)
 
 
