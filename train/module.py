@@ -6,7 +6,8 @@ adds the losses, the optimiser and the metrics, so export and the robot never se
 Per image: the soft pixel stage gives a soft segment mask; its hard form is split into connected
 components outside the graph (OpenCV); soft moments inside each component give the Hu features, so
 the segment loss's gradient reaches the colour bounds through the soft mask. A segment is a pole when
-more than half of it lies on a labelled pole. Losses: segment BCE + ``pixel_weight`` x pixel BCE
+more than half of it lies on a labelled pole (or, with ``segment_target: box``, when it is the one
+segment whose box best matches a labelled pole's box; :func:`segment_targets`). Losses: segment BCE + ``pixel_weight`` x pixel BCE
 between the soft colour mask and the labelled pole masks.
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ import math
 from typing import Literal
 
 import lightning as L
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -37,6 +39,98 @@ def best_f1_threshold(scores: torch.Tensor, is_pole: torch.Tensor) -> tuple[floa
         if f1 > best[1]:
             best = (thr, f1)
     return best
+
+
+def pixel_loss(prob_or_logit: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, balance: float = 0.5,
+               dice: float = 0.0, logits: bool = False) -> torch.Tensor:
+    """Pixel loss between a pole-probability map and the labelled pole mask, all ``(B, 1, H, W)``.
+
+    Class-balanced BCE: pole pixels carry the weight share ``balance`` (0.5: as much weight on the
+    thin pole as on the whole street), plus ``dice`` x (1 - soft Dice) per image. Measured for the
+    PixelNet alone (1500 steps on datasets/synth-train2, pixel IoU on synth-test at the best logit
+    threshold): balance 0.5 gives 0.43 but only 0.27 at logit 0 (precision 0.28: the mask leaks into
+    the walls beside the pole); balance 0.2 + dice 1 gives 0.44, and 0.40 at logit 0 (precision 0.49).
+    """
+    frac = target.mean().clamp_min(1e-3)
+    w = torch.where(target > 0.5, balance / frac, (1.0 - balance) / (1 - frac).clamp_min(1e-3)) * valid
+    if logits:
+        bce = F.binary_cross_entropy_with_logits(prob_or_logit, target, reduction="none")
+        prob = torch.sigmoid(prob_or_logit)
+    else:
+        prob = prob_or_logit.clamp(1e-6, 1 - 1e-6)
+        bce = F.binary_cross_entropy(prob, target, reduction="none")
+    loss = (bce * w).sum() / valid.sum().clamp_min(1)
+    if dice:
+        p = prob * valid
+        inter = (p * target).sum((1, 2, 3))
+        den = (p + target * valid).sum((1, 2, 3))
+        loss = loss + dice * (1.0 - (2.0 * inter + 1.0) / (den + 1.0)).mean()
+    return loss
+
+
+SegmentTarget = Literal["box", "majority"]
+
+
+@torch.no_grad()
+def segment_targets(labels: torch.Tensor, k: int, instances: torch.Tensor, rule: SegmentTarget = "majority") -> torch.Tensor:
+    """Which segments are "pole" for the segment loss: ``(B, K)`` float 0/1.
+
+    Args:
+        labels: ``(B, H, W)`` int64 segment labels (0 background, 1..K), from ``label_segments``.
+        k: K.
+        instances: ``(B, 1, H, W)`` int64 labelled pole-instance ids (0 background).
+        rule: ``majority`` (default): every segment with more than half its pixels on a labelled
+            pole. ``box``: per labelled pole, the one segment whose box has the largest IoU with the
+            pole's box, if that IoU is >= 0.5: what ``polenet evaluate`` counts as the pole's
+            detection (a pole leaking into a wall beside it is still found; a fragment, or a second
+            segment on the same pole, is a false positive). Measured (session 3), refitting the
+            shipped stereo model's MLP on datasets/synth-train2 with each rule
+            (``python -m polenet.train.refit_classifier runs/stereo3/checkpoints/last.ckpt --data
+            datasets/synth-train2 --out R.ckpt --no-pixel-threshold --segment-target RULE``, then
+            ``polenet evaluate``): ``box`` F1 0.476 / 0.667 (synth-test / heldout-9001) against
+            ``majority`` 0.615 / 0.698; so ``majority`` stays the default. The 10-unit MLP on these
+            features does not separate the leaking poles from the wall strips beside poles, whatever
+            it is told they are.
+    """
+    if rule not in ("box", "majority"):
+        raise ValueError(f"segment_target must be 'box' or 'majority', got {rule!r}")
+    out = torch.zeros(labels.shape[0], k, dtype=torch.float32)
+    if k == 0:
+        return out
+    if rule == "majority":
+        onehot = F.one_hot(labels.clamp_min(0), k + 1)[..., 1:].to(torch.float32)  # (B, H, W, K)
+        area = onehot.sum((1, 2))
+        on_pole = (onehot * (instances[:, 0] > 0).to(torch.float32)[..., None]).sum((1, 2))
+        return (on_pole > 0.5 * area).to(torch.float32)
+    from polenet.evaluate.matching import box_iou_matrix
+
+    for b in range(labels.shape[0]):
+        inst = instances[b, 0].cpu().numpy()
+        ids = np.unique(inst[inst > 0])
+        if not len(ids):
+            continue
+        lab = labels[b].cpu().numpy()
+        seg = _label_boxes(lab, k)
+        gt = _label_boxes(inst, ids)
+        iou = box_iou_matrix(seg[:, :4], gt[:, :4])  # (K, G); absent labels have empty boxes: IoU 0
+        for g in range(iou.shape[1]):
+            j = int(iou[:, g].argmax())
+            if iou[j, g] >= 0.5:
+                out[b, j] = 1.0
+    return out
+
+
+def _label_boxes(label_map: np.ndarray, ids) -> np.ndarray:
+    """``(len(ids), 4)`` boxes ``(x0, y0, x1, y1)`` (exclusive) of the values ``ids`` (an int, meaning
+    1..ids, or a sequence) in an integer map; an absent value gets the empty box (0, 0, 0, 0)."""
+    ids = np.arange(1, ids + 1) if isinstance(ids, (int, np.integer)) else np.asarray(ids)
+    boxes = np.zeros((len(ids), 4))
+    for n, i in enumerate(ids):
+        ys = np.flatnonzero((label_map == i).any(1))
+        if len(ys):
+            xs = np.flatnonzero((label_map[ys[0]:ys[-1] + 1] == i).any(0))
+            boxes[n] = (xs[0], ys[0], xs[-1] + 1, ys[-1] + 1)
+    return boxes
 
 
 class PoleLitModule(L.LightningModule):
@@ -64,13 +158,18 @@ class PoleLitModule(L.LightningModule):
         lr_schedule: ``constant`` (Adam at ``lr`` / ``lr_bounds`` throughout) or ``cosine`` (both
             decay to 5 % along a cosine over the run's steps, ``trainer.max_epochs``): with a constant
             rate the validation F1 of the stereo run swung by 0.2 between epochs.
+        segment_target: which segments the segment loss calls "pole" (:func:`segment_targets`):
+            ``majority`` (default) or ``box`` (the evaluation's rule; measured worse, see there).
+        pixel_balance, pixel_dice: the pixel loss (pre-training and joint fit, :func:`pixel_loss`):
+            the weight share of pole pixels in the balanced BCE, and the weight of a soft Dice term.
     """
 
     def __init__(self, net: PolePerception | None = None, init: Init = "config", learn_bounds: bool = True,
                  learn_classifier: bool = True, lr: float = 0.01, lr_bounds: float = 0.005,
                  pixel_weight: float = 1.0, pos_weight: float = 2.0, threshold: float = 0.5,
                  pretrain_steps: int = 0, pretrain_lr: float = 0.01, calibrate_threshold: bool = True,
-                 lr_schedule: Literal["constant", "cosine"] = "constant"):
+                 lr_schedule: Literal["constant", "cosine"] = "constant", segment_target: SegmentTarget = "majority",
+                 pixel_balance: float = 0.5, pixel_dice: float = 0.0):
         super().__init__()
         self.save_hyperparameters(ignore=["net"])
         self.net = net if net is not None else PolePerception()
@@ -161,9 +260,7 @@ class PoleLitModule(L.LightningModule):
             for batch in dm.train_dataloader():
                 logit = net(batch["image"].to(self.device))
                 target, valid = batch["pole_mask"].to(self.device), batch["valid"].to(self.device)
-                frac = target.mean().clamp_min(1e-3)
-                w = torch.where(target > 0.5, 0.5 / frac, 0.5 / (1 - frac).clamp_min(1e-3)) * valid
-                loss = F.binary_cross_entropy_with_logits(logit, target, weight=w)
+                loss = pixel_loss(logit, target, valid, self.hparams.pixel_balance, self.hparams.pixel_dice, logits=True)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -217,23 +314,15 @@ class PoleLitModule(L.LightningModule):
         feats, seg_valid, (labels, out) = self._segments(image, valid)
         probs = self.net.classify(feats)  # (B, K)
         k = probs.shape[1]
-        # target of each segment: more than half of its pixels on a labelled pole
-        onehot = F.one_hot(labels.clamp_min(0), k + 1)[..., 1:].to(image.dtype)  # (B, H, W, K)
-        area = onehot.sum((1, 2))
-        on_pole = (onehot * batch["pole_mask"][:, 0, :, :, None]).sum((1, 2))
-        target = (on_pole > 0.5 * area).to(probs.dtype)
+        target = segment_targets(labels, k, batch["instances"], self.hparams.segment_target).to(probs)
         if seg_valid.any():
             w = torch.where(target > 0.5, self.hparams.pos_weight, 1.0)[seg_valid]
             seg_loss = F.binary_cross_entropy(probs[seg_valid].clamp(1e-6, 1 - 1e-6), target[seg_valid], weight=w)
         else:
             seg_loss = probs.sum() * 0.0
-        colour = out["colour"].clamp(1e-6, 1 - 1e-6)
-        pix = F.binary_cross_entropy(colour, batch["pole_mask"], reduction="none")
-        pole_frac = batch["pole_mask"].mean().clamp_min(1e-3)
-        # balance pole and background pixels so that a thin pole is not drowned by the street
-        pw = torch.where(batch["pole_mask"] > 0.5, 0.5 / pole_frac, 0.5 / (1 - pole_frac).clamp_min(1e-3))
-        pixel_loss = (pix * pw * valid).sum() / valid.sum().clamp_min(1)
-        loss = seg_loss + self.hparams.pixel_weight * pixel_loss
+        # balanced so that a thin pole is not drowned by the street
+        pix_loss = pixel_loss(out["colour"], batch["pole_mask"], valid, self.hparams.pixel_balance, self.hparams.pixel_dice)
+        loss = seg_loss + self.hparams.pixel_weight * pix_loss
         self._last_probs = probs[seg_valid].detach().cpu()
         self._last_targets = target[seg_valid].detach().cpu()
         pred = probs >= self.hparams.threshold
@@ -243,7 +332,7 @@ class PoleLitModule(L.LightningModule):
         bs = image.shape[0]
         self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=bs, sync_dist=stage == "val")
         self.log(f"{stage}/segment_bce", seg_loss, batch_size=bs, sync_dist=stage == "val")
-        self.log(f"{stage}/pixel_bce", pixel_loss, batch_size=bs, sync_dist=stage == "val")
+        self.log(f"{stage}/pixel_bce", pix_loss, batch_size=bs, sync_dist=stage == "val")
         return loss, (tp, fp, fn)
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:

@@ -31,7 +31,9 @@ log = logging.getLogger(__name__)
 
 
 @torch.no_grad()
-def _segments(net, loader) -> tuple[torch.Tensor, torch.Tensor]:
+def _segments(net, loader, rule: str = "majority") -> tuple[torch.Tensor, torch.Tensor]:
+    from polenet.train.module import segment_targets
+
     feats, targets = [], []
     for batch in loader:
         image, valid = batch["image"], batch["valid"]
@@ -39,11 +41,8 @@ def _segments(net, loader) -> tuple[torch.Tensor, torch.Tensor]:
         hard = out["segment_mask"] * valid
         labels, k = net.label_segments(hard)
         f, ok = net.segment_features(hard, labels, k, out.get("pole_prob"))
-        onehot = F.one_hot(labels.clamp_min(0), k + 1)[..., 1:].to(image.dtype)
-        area = onehot.sum((1, 2))
-        on_pole = (onehot * batch["pole_mask"][:, 0, :, :, None]).sum((1, 2))
         feats.append(f[ok])
-        targets.append((on_pole > 0.5 * area)[ok].float())
+        targets.append(segment_targets(labels, k, batch["instances"], rule)[ok])
     return torch.cat(feats), torch.cat(targets)
 
 
@@ -101,7 +100,8 @@ def choose_pixel_threshold(recall: dict[float, tuple[int, int]]) -> float:
 
 def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr: float = 0.01,
                      pos_weight: float = 2.0, val_fraction: float = 0.2, seed: int = 0,
-                     calibrate_pixels: bool = True, pixel_score: bool | None = None) -> dict:
+                     calibrate_pixels: bool = True, pixel_score: bool | None = None,
+                     segment_target: str = "majority") -> dict:
     """Refit the MLP of ``checkpoint`` on ``data``; write ``out``. Returns the figures (counts, F1)."""
     from polenet.train.datamodule import PoleDataModule
     from polenet.train.module import best_f1_threshold
@@ -142,8 +142,8 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
                  "val_pole_instances": next(iter(recall.values()))[1] if recall else 0}
         log.info("PixelNet threshold %.2f -> %.2f (validation poles as one segment: %s of %d)", before,
                  net.pixelnet.threshold, recall.get(net.pixelnet.threshold, (0, 0))[0], pixel["val_pole_instances"])
-    xs, ys = _segments(net, dm.train_dataloader())
-    xv, yv = _segments(net, dm.val_dataloader())
+    xs, ys = _segments(net, dm.train_dataloader(), segment_target)
+    xv, yv = _segments(net, dm.val_dataloader(), segment_target)
     log.info("segments: %d train (%d poles), %d val (%d poles)", len(ys), int(ys.sum()), len(yv), int(yv.sum()))
     if not len(ys) or not ys.any():
         raise InputError(data, "the front end gives no pole segment on the training images: nothing to fit")
@@ -165,7 +165,7 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
     ckpt["state_dict"] = {f"net.{k}": v for k, v in net.state_dict().items()}
     extra = dict(ckpt.get("polenet", {}))
     extra.update(net_config=net.config(), threshold=float(best[0]),
-                 refit={"steps": steps, "pixel_score": net.pixel_score, "train_segments": len(ys), "val_segments": len(yv), "val_f1": best[1],
+                 refit={"steps": steps, "pixel_score": net.pixel_score, "segment_target": segment_target, "train_segments": len(ys), "val_segments": len(yv), "val_f1": best[1],
                         **{k: v for k, v in pixel.items() if k != "val_poles_one_segment"}})
     ckpt["polenet"] = extra
     with atomic_path(out, suffix=".ckpt") as tmp:
@@ -188,11 +188,16 @@ def main(argv: list[str] | None = None) -> int:
                         "(a fresh MLP is fitted); default: as the checkpoint")
     p.add_argument("--no-pixel-threshold", action="store_true",
                    help="keep the PixelNet threshold of the checkpoint (default: choose it on validation)")
+    p.add_argument("--segment-target", choices=("majority", "box"), default="majority",
+                   help="which segments are poles for the MLP (polenet.train.module.segment_targets): every "
+                        "segment mostly on a pole (default), or the one segment per labelled pole with box "
+                        "IoU >= 0.5 (the evaluation's rule)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         print(refit_classifier(args.checkpoint, args.data, args.out, steps=args.steps,
-                               calibrate_pixels=not args.no_pixel_threshold, pixel_score=args.pixel_score))
+                               calibrate_pixels=not args.no_pixel_threshold, pixel_score=args.pixel_score,
+                               segment_target=args.segment_target))
     except InputError as exc:
         print(f"polenet: error: {exc}")
         return 2

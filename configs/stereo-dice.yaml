@@ -1,0 +1,34 @@
+# Candidate successor of `stereo.yaml` (session 3): the same joint fit, with a tighter PixelNet mask.
+# The pixel loss puts a 0.2 weight share on pole pixels (was 0.5) plus a soft Dice term, and the
+# PixelNet is pre-trained 1500 steps alone (was 300): alone, that gives pixel IoU 0.40 at logit 0
+# (precision 0.49) where the old loss gave 0.27 (precision 0.28: poles leaking into walls beside them).
+# See configs/README.md for whether it replaced the shipped model.
+model:
+  net:
+    class_path: polenet.perception.model.PolePerception
+    init_args:
+      config:
+        edges: {edge_low: 0.06, edge_high: 0.12, steps: 2}
+        pixelnet: {channels: 12, dilations: [1, 2, 4, 8, 16], stride: 2}
+        classifier: {hidden: 10, pixel_score: true}
+  init: statistical
+  learn_bounds: true
+  learn_classifier: true
+  lr: 0.02
+  lr_bounds: 0.005
+  pixel_weight: 1.0
+  pixel_balance: 0.2
+  pixel_dice: 1.0
+  pos_weight: 2.0
+  threshold: 0.5
+  pretrain_steps: 1500
+  pretrain_lr: 0.01
+  lr_schedule: cosine
+data:
+  max_side: 768
+  crop_width: 320
+  batch_size: 4
+  val_fraction: 0.2
+  seed: 0
+trainer:
+  max_epochs: 12
