@@ -53,6 +53,7 @@ _MIN_FACE_VIEW_COS = 0.17   # |cos| of the angle between view ray and face norma
 _MOUNTING_SIGMA_DEG = 2.0   # how far an arm's face may be from parallel to the pole's axis (1 sigma)
 _MAX_STEREO_SIGMA_DEG = 3.0  # a stereo face plane alone is used when at least this certain
 _MAX_STEREO_SIGMA_FUSE_DEG = 1.0  # a stereo face plane less certain than this is not fused
+_MAX_MODEL_YAW_SIGMA_DEG = 1.0  # the mounting model's arm yaw must be at least this certain (1 sigma)
 _MODEL_SIGMA_M = 0.005     # the mounting model's own error (arm depth, a bolt's seat), 1 sigma
 _MATCH_WINDOW_PX = 9.0       # NCC window side assumed for the face points' error correlation (match_points' default is now 11)
 
@@ -356,7 +357,7 @@ def _radius_at(seg: PoleSegment2D, point: np.ndarray, rig: StereoRig) -> float |
 
 
 def face_model_holes(holes_left: np.ndarray, band_direction: np.ndarray, seg: PoleSegment2D,
-                     pole: PoleMeasurement, rig: StereoRig, depth_m: float
+                     pole: PoleMeasurement, rig: StereoRig, depth_m: float, direction_sigma_rad: float = 0.0
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None:
     """3D holes from the left image alone, the pole's 3D axis and the mounting (no disparity).
 
@@ -375,10 +376,13 @@ def face_model_holes(holes_left: np.ndarray, band_direction: np.ndarray, seg: Po
         seg, pole: the pole's left segment and 3D measurement (``position`` and ``axis`` set).
         rig: the stereo rig (left intrinsics).
         depth_m: the spec's arm depth (the front face's distance from the pole's surface).
+        direction_sigma_rad: the angular error of the holes' image line (radians).
 
     Returns:
         ``(points (N, 3), axis (3,), normal (3,), center (3,), radius)``, or ``None`` when the geometry is
-        degenerate (the holes' plane contains the pole's axis).
+        degenerate or the yaw it gives is uncertain by more than ``_MAX_MODEL_YAW_SIGMA_DEG`` (the
+        camera near the arm's height: the plane of the holes' image line then nearly contains the pole's
+        axis).
     """
     up = pole.axis / np.linalg.norm(pole.axis)
     mid = holes_left.mean(0)
@@ -393,7 +397,13 @@ def face_model_holes(holes_left: np.ndarray, band_direction: np.ndarray, seg: Po
     m = np.cross(rays2[0], rays2[1])
     m /= np.linalg.norm(m)
     n = m - (m @ up) * up
-    if np.linalg.norm(n) < 0.17 or abs(m @ up) < 1e-3:
+    if abs(m @ up) < 1e-3:
+        return None
+    # the arm's yaw comes from the tilt of the plane m away from the pole's axis: seen from the arm's
+    # own height (m along u) the image line does not tell the yaw at all. A rotation of the image line
+    # by its angular error turns m by about as much, and n by that over |m - (m.u) u|
+    yaw_sigma = direction_sigma_rad / max(float(np.linalg.norm(n)), 1e-9)
+    if yaw_sigma > math.radians(_MAX_MODEL_YAW_SIGMA_DEG):
         return None
     n /= np.linalg.norm(n)
     p0 = pole.position
@@ -509,7 +519,13 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
     model = None
     if pole is not None and pole.position is not None and pole.axis is not None:
         band_dir = np.array([left.band_line[1], -left.band_line[0]])
-        model = face_model_holes(left.holes, band_dir, left_seg, pole, rig, arm_spec.depth_m)
+        # the image line's angular error: half a pixel at either end of the longest of the holes'
+        # spread and the edge lines' extent
+        along = np.concatenate([left.lines[:, :2] @ band_dir, left.lines[:, 2:] @ band_dir, left.holes @ band_dir])
+        dir_sigma = math.sqrt(0.5) / max(float(np.ptp(along)), 1.0)
+        model = face_model_holes(left.holes, band_dir, left_seg, pole, rig, arm_spec.depth_m, dir_sigma)
+        if model is None:
+            out.extra["mounting_model"] = "not used: degenerate or yaw uncertain (camera near the arm's height)"
     out.extra["holes_matched"] = len(stereo_xyz)
     if not stereo_xyz and model is None:
         return out
@@ -522,6 +538,7 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
     # 3 sigma from the model's say the pole's 3D is off: the stereo holes alone are then kept.
     rays = _left_rays(left.holes, rig)
     plane = None
+    axis_inconsistent = False
     if model is not None:
         pts_m, _, n_m, center_m, _ = model
         cov = pole.position_cov if pole.position_cov is not None else np.zeros((3, 3))
@@ -540,18 +557,31 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
             c_st, s_st = float(np.sum(wgt * ci[good]) / wgt.sum()), float(1.0 / math.sqrt(wgt.sum()))
             out.extra["face_offset_model_m"], out.extra["face_offset_stereo_m"] = c_model, c_st
             # the model's normal is that of the pole's 3D axis: a wrong axis tilts the plane, and the
-            # holes' offsets then drift along the arm beyond their noise (chi-square per degree of
-            # freedom over 3, at least 3 holes)
-            chi2 = float(np.sum(((ci[good] - c_st) / np.maximum(si[good], 1e-4)) ** 2))
-            dof = int(good.sum()) - 1
-            out.extra["face_offset_chi2_dof"] = chi2 / dof if dof > 0 else None
-            tilted = dof >= 2 and chi2 / dof > 3.0
+            # stereo holes' offsets c_i then drift along the arm. Their slope against the position
+            # along the arm, with its standard error from the fit's own residuals (the holes' actual
+            # disparity noise, often well under the 0.25 px of the bound), tells: a slope over 3
+            # standard errors and over tan(3 degrees) (the screw direction's tolerance) rejects the model
+            tilted = False
+            if good.sum() >= 3:
+                sg = (xs[good] - xs[good].mean(0)) @ model[1]
+                sxx = float(np.sum((sg - sg.mean()) ** 2))
+                if sxx > 1e-6:
+                    beta = float(np.sum((sg - sg.mean()) * (ci[good] - ci[good].mean())) / sxx)
+                    res = ci[good] - ci[good].mean() - beta * (sg - sg.mean())
+                    dof = int(good.sum()) - 2
+                    s_res = math.sqrt(float(np.sum(res**2)) / dof) if dof > 0 else float(np.max(si[good]))
+                    s_res = max(s_res, 0.2 * float(np.min(si[good])))
+                    se_beta = s_res / math.sqrt(sxx)
+                    out.extra["face_offset_slope"] = beta
+                    out.extra["face_offset_slope_se"] = se_beta
+                    tilted = abs(beta) > 3.0 * se_beta and abs(beta) > math.tan(math.radians(3.0))
+                    axis_inconsistent = tilted
             if not tilted and abs(c_st - c_model) <= 3.0 * math.hypot(s_st, s_model):
                 w_m, w_s = 1.0 / s_model**2, 1.0 / s_st**2
                 plane = ((w_m * c_model + w_s * c_st) / (w_m + w_s), 1.0 / math.sqrt(w_m + w_s))
             else:
-                log.info("stereo holes put the front face %.3f m from the mounting model's (chi2/dof %.1f): "
-                         "model not used", c_st - c_model, chi2 / dof if dof > 0 else float("nan"))
+                log.info("stereo holes put the front face %.3f m from the mounting model's (tilted: %s): "
+                         "model not used", c_st - c_model, tilted)
                 plane = None
     li, xyz_l, right_uv = [], [], []
     n_model_only = 0
@@ -635,7 +665,11 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
                     out.extra["screw_direction_stereo"] = normal
                     out.extra["screw_sigma_stereo_deg"] = math.degrees(sigma)
     n_mount = None
-    if pole is not None and pole.axis is not None:
+    if axis_inconsistent:
+        # the holes show the face tilted against the pole's measured axis: the mounting normal, made
+        # from that axis, would be off by as much; no screw direction rather than a wrong one
+        out.extra["screw_direction_reason"] = "pole axis inconsistent with the holes"
+    elif pole is not None and pole.axis is not None:
         # the mounting: the front face contains the arm's axis and is parallel to the pole's axis
         n_mount = np.cross(d, pole.axis)
         if np.linalg.norm(n_mount) > 1e-6 and abs(n_mount @ view) / np.linalg.norm(n_mount) >= _MIN_FACE_VIEW_COS:

@@ -167,3 +167,37 @@ def test_find_arm_2d_sizes_follow_depth(arm_scene, rig):
     z = 3.0
     a = find_arm_2d(arm_scene.left_bgr, left, z, rig.K1[0, 0], 1.8, 0.09, 0.022)
     assert a is not None and a.expected_hole_px == pytest.approx(0.022 * rig.K1[0, 0] / z)
+
+
+# ------------------------------------------------------------------ far arms: the mounting model
+def test_far_arm_holes_placed_on_front_face(tv, rig):
+    """At 8 m on this rig one hole's stereo depth error is ~0.2 m (Z^2 0.25 px / (f B)); placed on the
+    front face from the pole's 3D axis and the spec (the mounting model), holes and nuts are within
+    centimetres. Stereo triangulation alone gave 6-26 cm on this kind of scene (docs/geometry.md)."""
+    spec = PoleSpec()
+    pole = tv.standard_pole(8.0, 0.1, (2.0, -1.0), top_y=-2.6)   # arm seen ~16 degrees above the rig
+    arm = tv.arm_on_pole(pole, pole.length - 0.35, 15.0)
+    scene = tv.render(rig, pole, arm, ss=2, seed=3)
+    out, _ = _measure(scene, rig, spec)
+    assert out is not None and len(out.holes) >= 4
+    assert "face_offset_model_m" in out.extra                      # the model was used, not refused
+    errs = [min(np.linalg.norm(h["position"] - q) for q in arm.holes) for h in out.holes]
+    assert max(errs) < 0.02, errs
+    truth_nuts = [arm.center + o * arm.axis for o in spec.crossarm.nut_offsets_m]
+    assert max(np.linalg.norm(n - t) for n, t in zip(out.nuts, truth_nuts)) < 0.015
+    assert _angle_deg(out.screw_direction, arm.normal) < 3.0 and out.screw_direction[2] < 0
+
+
+def test_arm_angle_range_at_the_arms_height_is_narrow(rig):
+    """An arm level with the camera's centre projects onto one image row whatever its yaw: the range is
+    the margin alone; seen from 3 m below, yaw tilts its image, and the range widens."""
+    from polenet.crossarm import arm_angle_range_at
+    from polenet.runtime.pole import PoleMeasurement
+
+    pole = PoleMeasurement(left=None, right=None, position=np.array([0.0, 0.0, 10.0]), axis=np.array([0.0, -1.0, 0.0]))
+    uv_level = project(np.array([[0.0, 0.0, 10.0]]), rig)[0][0]
+    lo, hi = arm_angle_range_at(pole, rig.K1, rig.D1, np.eye(3), np.zeros(3), rig.image_size, uv_level, margin_deg=5.0)
+    assert -5.5 < lo < -4.5 and 4.5 < hi < 5.5
+    uv_high = project(np.array([[0.0, -3.0, 10.0]]), rig)[0][0]
+    lo2, hi2 = arm_angle_range_at(pole, rig.K1, rig.D1, np.eye(3), np.zeros(3), rig.image_size, uv_high, margin_deg=5.0)
+    assert hi2 - lo2 > 15.0
