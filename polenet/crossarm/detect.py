@@ -178,7 +178,8 @@ def find_arm_2d(image: np.ndarray, pole: PoleSegment2D, depth_m: float | None, f
     blackhat = hole_blackhat(gray, hole_px)
     for key, score in ranked:
         sel = np.frombuffer(key, dtype=bool)
-        if not _arm_shaped(lines[sel], v_axis[sel], face_px, arm_px):
+        shaped = _arm_shaped(lines[sel], v_axis[sel], face_px, arm_px)
+        if shaped is None:
             continue
         if angle_range_at is not None:
             rng = angle_range_at(axis_u, 0.5 * float(v_axis[sel].min() + v_axis[sel].max()))
@@ -187,7 +188,9 @@ def find_arm_2d(image: np.ndarray, pole: PoleSegment2D, depth_m: float | None, f
                 continue
         cand = _band_and_holes(gray, lines[sel], v_axis[sel], lengths[sel], axis_u, pole_w, face_px,
                                arm_px, hole_px, blackhat)
-        rank = (len(cand[3]), score)
+        # a band with both of its edges found comes first; one edge (the other of low contrast) only
+        # where no two-edged band is there
+        rank = (shaped, len(cand[3]), score)
         if log.isEnabledFor(logging.DEBUG):
             log.debug("group %s: %d holes, length %.0f", np.round(lines[sel]).astype(int).tolist(), len(cand[3]), score)
         if best is None or rank > best[0]:
@@ -199,22 +202,23 @@ def find_arm_2d(image: np.ndarray, pole: PoleSegment2D, depth_m: float | None, f
     return Arm2D(bbox, group, band_line, holes, areas, hole_px, face_px, np.array([axis_u, mid_v]))
 
 
-def _arm_shaped(group: np.ndarray, v_axis: np.ndarray, face_px: float, arm_px: float) -> bool:
-    """Whether a group of parallel edge lines can be the two sides of an arm.
+def _arm_shaped(group: np.ndarray, v_axis: np.ndarray, face_px: float, arm_px: float) -> bool | None:
+    """Whether a group of parallel edge lines can be the edges of an arm.
 
-    The arm is a bar of square section (``height_m`` = ``depth_m``), so from any side its image is a band
-    at least one face height tall (``face_px``, from the spec and the pole's depth) between two edges:
-    a single edge (a horizon, a roof line, a cable's two edges a pixel or two apart) is not an arm. The
-    band's thickness is measured at the pole's axis column, across the band; half a face height is
-    required (a face seen from below foreshortens, the bottom face then adds its own height). Its lines
-    cannot be much longer than the arm (``length_m`` at the pole's depth; 1.5 x for a near end seen
-    closer than the pole).
+    Its lines cannot be much longer than the arm (``length_m`` at the pole's depth; 1.5 x for a near
+    end seen closer than the pole): ``None`` (not an arm: a horizon, a roof line, a kerb). Otherwise
+    ``True`` when it holds both sides of a band at least half a face height thick across (the arm has
+    a square section, ``height_m`` = ``depth_m``, so any view shows at least one face height between two
+    edges; a face seen from below foreshortens, the bottom face then adds its own height), ``False``
+    for a single edge (the arm's other edge of low contrast, or a cable).
     """
     ang = np.radians(np.median(_line_angle_deg(group)))
     thickness = float(np.ptp(v_axis)) * abs(math.cos(ang))
     d = np.array([math.cos(ang), math.sin(ang)])
     along = np.concatenate([group[:, :2] @ d, group[:, 2:] @ d])
-    return thickness >= max(1.5, _MIN_BAND_FACES * face_px) and float(np.ptp(along)) <= _MAX_ARM_LENGTHS * arm_px
+    if float(np.ptp(along)) > _MAX_ARM_LENGTHS * arm_px:
+        return None
+    return bool(thickness >= max(1.5, _MIN_BAND_FACES * face_px))
 
 
 def _band_and_holes(gray: np.ndarray, group: np.ndarray, vg: np.ndarray, lengths: np.ndarray, axis_u: float,
