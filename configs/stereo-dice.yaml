@@ -1,6 +1,6 @@
 # Candidate successor of `stereo.yaml` (session 3): the same joint fit, with a tighter PixelNet mask.
 # The pixel loss puts a 0.2 weight share on pole pixels (was 0.5) plus a soft Dice term, and the
-# PixelNet is pre-trained 1500 steps alone (was 300): alone, that gives pixel IoU 0.40 at logit 0
+# PixelNet is pre-trained 1500 steps alone with a warm-up (was 300 at a constant rate): alone, that gives pixel IoU 0.40 at logit 0
 # (precision 0.49) where the old loss gave 0.27 (precision 0.28: poles leaking into walls beside them).
 # See configs/README.md for whether it replaced the shipped model.
 model:
@@ -23,6 +23,8 @@ model:
   threshold: 0.5
   pretrain_steps: 1500
   pretrain_lr: 0.01
+  # warm-up then decay: at a constant 0.01 this loss killed the PixelNet's ReLUs in the first steps
+  pretrain_schedule: onecycle
   lr_schedule: cosine
 data:
   max_side: 768
@@ -31,4 +33,4 @@ data:
   val_fraction: 0.2
   seed: 0
 trainer:
-  max_epochs: 12
+  max_epochs: 10

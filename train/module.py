@@ -152,6 +152,10 @@ class PoleLitModule(L.LightningModule):
             (pixel BCE against the pole masks): cheap, and it gives the joint fit segments to work
             with from the first step. 0 (or no front end) skips it.
         pretrain_lr: the learning rate of that pre-training.
+        pretrain_schedule: ``constant`` (Adam at ``pretrain_lr``) or ``onecycle`` (warm-up over the
+            first 10 % of the steps to ``pretrain_lr``, then a cosine decay: what
+            ``benchmarks/pixelnet_alone.py`` measures). With balance 0.2 + Dice the constant rate
+            killed every ReLU of the PixelNet in the first steps (logits -0.8 everywhere, no segment).
         calibrate_threshold: store with the model the decision threshold that maximises the segment F1
             on the validation images of the last epoch (``threshold`` is used when there are no
             validation segments); ``False`` keeps ``threshold``.
@@ -169,7 +173,8 @@ class PoleLitModule(L.LightningModule):
                  pixel_weight: float = 1.0, pos_weight: float = 2.0, threshold: float = 0.5,
                  pretrain_steps: int = 0, pretrain_lr: float = 0.01, calibrate_threshold: bool = True,
                  lr_schedule: Literal["constant", "cosine"] = "constant", segment_target: SegmentTarget = "majority",
-                 pixel_balance: float = 0.5, pixel_dice: float = 0.0):
+                 pixel_balance: float = 0.5, pixel_dice: float = 0.0,
+                 pretrain_schedule: Literal["constant", "onecycle"] = "constant"):
         super().__init__()
         self.save_hyperparameters(ignore=["net"])
         self.net = net if net is not None else PolePerception()
@@ -255,6 +260,12 @@ class PoleLitModule(L.LightningModule):
         torch.manual_seed(self.hparams.seed if hasattr(self.hparams, "seed") else 0)
         net = self.net.pixelnet
         opt = torch.optim.Adam(net.parameters(), lr=self.hparams.pretrain_lr)
+        sched = None
+        if self.hparams.pretrain_schedule == "onecycle":
+            sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=self.hparams.pretrain_lr,
+                                                        total_steps=self.hparams.pretrain_steps, pct_start=0.1)
+        elif self.hparams.pretrain_schedule != "constant":
+            raise ValueError(f"pretrain_schedule must be 'constant' or 'onecycle', got {self.hparams.pretrain_schedule!r}")
         step = 0
         while step < self.hparams.pretrain_steps:
             for batch in dm.train_dataloader():
@@ -264,9 +275,11 @@ class PoleLitModule(L.LightningModule):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+                if sched is not None:
+                    sched.step()
                 step += 1
                 if step % 50 == 0 or step == self.hparams.pretrain_steps:
-                    log.info("front-end pre-training step %d: pixel BCE %.4f", step, float(loss))
+                    log.info("front-end pre-training step %d: pixel loss %.4f", step, float(loss.detach()))
                 if step >= self.hparams.pretrain_steps:
                     break
 

@@ -42,8 +42,11 @@ def _ckpt(path: Path) -> dict:
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.stem for c in CONFIGS])
 def test_fast_dev_run_each_config(toy, tmp_path, config):
+    # pre-training shortened (the stereo configs pre-train the PixelNet for 300-1500 steps); it still
+    # runs, with each config's schedule
+    short = ["--model.pretrain_steps", "20"] if "pretrain_steps" in config.read_text() else []
     rc = main(["train", "--data", str(toy), "--config", str(config), "--out", str(tmp_path / "run"),
-               "--trainer.fast_dev_run", "true", *QUIET])
+               "--trainer.fast_dev_run", "true", *short, *QUIET])
     assert rc == 0
 
 
