@@ -177,6 +177,51 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
     return figures
 
 
+def calibrate_threshold(checkpoint: str, data: str, out: str, rule: str = "box", val_fraction: float = 0.2,
+                        seed: int = 0) -> dict:
+    """Only the decision threshold of ``checkpoint``: the one of best segment F1 on the validation split
+    (by source, as training splits it), the segments' targets by ``rule`` (:func:`polenet.train.module.segment_targets`);
+    nothing else changes. Writes ``out`` (training format, atomic). Returns the figures.
+
+    ``box`` scores what ``polenet evaluate`` scores: a fragment or a second segment on a pole is a false
+    positive, so the threshold is not pulled down by fragments, as the training's ``majority`` rule pulls
+    it (the session-3 stereo model: 0.53 by ``majority``, 0.87 by ``box``; synth-test F1 0.554 -> 0.738).
+    """
+    from polenet.export.checkpoint import load_perception
+    from polenet.train.datamodule import PoleDataModule
+    from polenet.train.module import best_f1_threshold
+
+    try:
+        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise InputError(checkpoint, f"not a readable checkpoint ({str(exc).splitlines()[0][:200]})") from None
+    net, _ = load_perception(checkpoint)
+    net.eval()
+    dm = PoleDataModule(data=data, max_side=ckpt.get("polenet", {}).get("max_side"), crop_width=None, batch_size=4,
+                        val_fraction=val_fraction, seed=seed)
+    dm.setup()
+    xv, yv = _segments(net, dm.val_dataloader(), rule)
+    if not len(yv) or not yv.any():
+        raise InputError(data, "no validation segment is a pole: no threshold to choose")
+    with torch.no_grad():
+        pv = net.classifier(xv)
+    before = float(net.decision_threshold)
+    thr, f1 = best_f1_threshold(pv, yv > 0.5)
+    net.decision_threshold.fill_(thr)
+    ckpt["state_dict"] = {f"net.{k}": v for k, v in net.state_dict().items()}
+    extra = dict(ckpt.get("polenet", {}))
+    extra.update(net_config=net.config(), threshold=float(thr),
+                 calibrated={"rule": rule, "threshold_before": before, "val_segments": len(yv), "val_poles": int(yv.sum()),
+                             "val_f1": f1})
+    ckpt["polenet"] = extra
+    with atomic_path(out, suffix=".ckpt") as tmp:
+        torch.save(ckpt, tmp)
+    figures = {"threshold": thr, "threshold_before": before, "val_segment_f1": f1, "val_segments": len(yv),
+               "val_poles": int(yv.sum()), "rule": rule}
+    log.info("calibrated: %s", figures)
+    return figures
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m polenet.train.refit_classifier", description=__doc__.splitlines()[0])
     p.add_argument("checkpoint")
@@ -192,9 +237,15 @@ def main(argv: list[str] | None = None) -> int:
                    help="which segments are poles for the MLP (polenet.train.module.segment_targets): every "
                         "segment mostly on a pole (default), or the one segment per labelled pole with box "
                         "IoU >= 0.5 (the evaluation's rule)")
+    p.add_argument("--threshold-only", action="store_true",
+                   help="change nothing but the decision threshold, chosen on validation by --segment-target "
+                        "(calibrate_threshold; use --segment-target box for the evaluation's rule)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
+        if args.threshold_only:
+            print(calibrate_threshold(args.checkpoint, args.data, args.out, rule=args.segment_target))
+            return 0
         print(refit_classifier(args.checkpoint, args.data, args.out, steps=args.steps,
                                calibrate_pixels=not args.no_pixel_threshold, pixel_score=args.pixel_score,
                                segment_target=args.segment_target))
