@@ -121,16 +121,13 @@ def segment_targets(labels: torch.Tensor, k: int, instances: torch.Tensor, rule:
 
 
 def _label_boxes(label_map: np.ndarray, ids) -> np.ndarray:
-    """``(len(ids), 4)`` boxes ``(x0, y0, x1, y1)`` (exclusive) of the values ``ids`` (an int, meaning
-    1..ids, or a sequence) in an integer map; an absent value gets the empty box (0, 0, 0, 0)."""
+    """``(len(ids), 4)`` boxes ``(x0, y0, x1, y1)`` (exclusive, :func:`polenet.data.coco.mask_bbox`) of
+    the values ``ids`` (an int, meaning 1..ids, or a sequence) in an integer map; an absent value gets the
+    empty box (0, 0, 0, 0), so rows stay aligned with ``ids``."""
+    from polenet.data.coco import mask_bbox
+
     ids = np.arange(1, ids + 1) if isinstance(ids, (int, np.integer)) else np.asarray(ids)
-    boxes = np.zeros((len(ids), 4))
-    for n, i in enumerate(ids):
-        ys = np.flatnonzero((label_map == i).any(1))
-        if len(ys):
-            xs = np.flatnonzero((label_map[ys[0]:ys[-1] + 1] == i).any(0))
-            boxes[n] = (xs[0], ys[0], xs[-1] + 1, ys[-1] + 1)
-    return boxes
+    return np.array([mask_bbox(label_map == i) or (0.0, 0.0, 0.0, 0.0) for i in ids], np.float64).reshape(-1, 4)
 
 
 class PoleLitModule(L.LightningModule):
