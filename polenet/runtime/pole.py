@@ -46,6 +46,7 @@ __all__ = [
     "pair_segments",
     "measure_pole",
     "refine_edges",
+    "snap_edges",
     "inclination_deg",
 ]
 
@@ -338,6 +339,100 @@ def refine_edges(seg: PoleSegment2D, image: np.ndarray, min_contrast: float = 0.
     return replace(seg, **new_edges)
 
 
+def _colour_step(image: np.ndarray) -> tuple[np.ndarray, callable]:
+    """The image as (H, W, C) float32 in [0, 1] and a function giving, at rows ``v`` and pixel
+    boundaries ``c`` (between columns ``c - 1`` and ``c``), the step across it: the largest channel
+    difference between the pixels one further out on each side (``c + 1`` and ``c - 2``), so an edge
+    blurred over two or three pixels counts whole and a shading ramp counts only its slope."""
+    from polenet.imageio import as_bgr, white_level
+
+    img = image
+    if img.ndim == 2:
+        img = np.dstack([img] * 3)
+    bgr = as_bgr(img)
+    f = bgr.astype(np.float32) / np.float32(white_level(bgr))
+    w = f.shape[1]
+
+    def step(v: np.ndarray, c: np.ndarray) -> np.ndarray:
+        ok = (c - 2 >= 0) & (c + 1 < w)
+        out = np.full(c.shape, np.nan, np.float32)
+        vv = np.broadcast_to(v, c.shape)[ok]
+        out[ok] = np.abs(f[vv, c[ok] + 1] - f[vv, c[ok] - 2]).max(-1)
+        return out
+
+    return f, step
+
+
+def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ratio: float = 3.0
+               ) -> PoleSegment2D | None:
+    """Move a silhouette edge that lies on a shading ramp out to the pole's real outline.
+
+    A per-pixel network trained on lit concrete can leave out a pole's shadowed half: its mask then
+    ends where the shading gets dark, a gentle ramp, not at the outline, which is a step against the
+    background. For each edge, the colour step across lines parallel to the edge line is read in every
+    inlier row, from 2 px inside to ``1.5 x`` the segment's width outside, and its median over rows
+    taken. When the step at the edge itself is weak and, further out, the first offset whose step is at
+    least ``ratio`` times it (and at least ``min_step`` of full scale) is found, the edge moves there
+    (per row, to the strongest step within 2 px), and its line is refitted.
+
+    Returns:
+        a new :class:`PoleSegment2D` with the moved edge(s), or ``None`` when neither edge moved.
+        Which hypothesis to keep is :func:`measure_pole`'s (the diameter gate); the sub-pixel
+        position is :func:`refine_edges`'.
+    """
+    if not seg.has_edges:
+        return None
+    width = seg.width_px()
+    if width is None or not math.isfinite(width) or width <= 1:
+        return None
+    _, step = _colour_step(image)
+    d_max = int(math.ceil(1.5 * width)) + 4
+    offsets = np.arange(-2, d_max + 1)
+    new_edges: dict[str, EdgeLine] = {}
+    for name in ("left_edge", "right_edge"):
+        edge = getattr(seg, name)
+        out_sign = -1 if edge.side == "left" else 1
+        v = np.unique(edge.points[:, 1]).astype(int)
+        u_line = np.array([edge.u_at(float(r)) for r in v])
+        c0 = np.round(u_line + 0.5).astype(int)  # boundary nearest to the line in each row
+        c = c0[:, None] + out_sign * offsets[None, :]
+        s = step(v[:, None], c)
+        valid = np.isfinite(s)
+        with np.errstate(all="ignore"):
+            g = np.nanmedian(s, 0)
+        g[valid.mean(0) < 0.6] = np.nan  # offsets that leave the image in most rows
+        g0 = np.nanmax(g[:5])  # offsets -2..2: the edge where the mask puts it
+        if not np.isfinite(g0):
+            continue
+        far = np.flatnonzero((offsets >= 4) & np.isfinite(g) & (g >= max(ratio * g0, min_step)))
+        if far.size == 0:
+            continue
+        k = far[0] + int(np.nanargmax(g[far[0]:far[0] + 4]))
+        # per row: the strongest step within 2 px of the chosen offset
+        band = np.clip(np.arange(k - 2, k + 3), 0, offsets.size - 1)
+        sb = np.where(np.isfinite(s[:, band]), s[:, band], -1.0)
+        best = band[np.argmax(sb, 1)]
+        keep = sb.max(1) >= 0.5 * g[k]
+        if keep.sum() < _MIN_EDGE_POINTS:
+            continue
+        cols = (c0 + out_sign * offsets[best])[keep] - 0.5
+        pts = np.stack([cols, v[keep].astype(np.float64)], 1)
+        fit = _fit_line_tls(pts, _OUTLIER_FLOOR_PX)
+        if fit is None or fit[1].sum() < _MIN_EDGE_POINTS or abs(fit[0][0]) <= 0.2:
+            continue
+        line = fit[0] / math.hypot(fit[0][0], fit[0][1])
+        new_edges[name] = EdgeLine(line, pts[fit[1]], edge.side, fit[2])
+        log.debug("snap_edges: %s edge moved %d px out (step %.3f -> %.3f)", edge.side,
+                  int(offsets[k]), g0, g[k])
+    if not new_edges:
+        return None
+    le, re_ = new_edges.get("left_edge", seg.left_edge), new_edges.get("right_edge", seg.right_edge)
+    if seg.mask is None:
+        return replace(seg, left_edge=le, right_edge=re_, alternative=None)
+    vs, us = np.nonzero(seg.mask)
+    return _segment_from_edges(seg.mask, vs, us, seg.bbox, seg.centroid, le, re_, seg.touches_border)
+
+
 # --------------------------------------------------------------------------------------- helpers
 def _undistort(uv: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
     """(N, 2) distorted pixels -> (N, 2) normalised coordinates (x/z, y/z), iterated to convergence."""
@@ -624,6 +719,16 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
     (``alternative``: holes inside the silhouette bridged or not), the other combinations are measured
     too and the first that passes the gate is returned.
     """
+    if refine and right_seg is not None and left_bgr is not None and right_bgr is not None:
+        snapped = (snap_edges(left_seg, left_bgr), snap_edges(right_seg, right_bgr))
+        if snapped != (None, None):
+            ms = _measure_pole(snapped[0] or left_seg, snapped[1] or right_seg, left_bgr, right_bgr, rig,
+                               spec, sigma_px, method, refine)
+            if ms.measured and ms.diameter_ok is not False:
+                ms.left, ms.right = left_seg, right_seg  # the 2D report stays the mask's
+                ms.extra = {**(ms.extra or {}), "edges_snapped": [snapped[0] is not None,
+                                                                  snapped[1] is not None]}
+                return ms
     m = _measure_pole(left_seg, right_seg, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
     if m.diameter_ok is not False or right_seg is None:
         return m

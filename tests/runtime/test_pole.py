@@ -15,6 +15,7 @@ from polenet.runtime.pole import (
     measure_pole,
     pair_segments,
     refine_edges,
+    snap_edges,
 )
 from polenet.spec import PoleSpec
 
@@ -195,3 +196,42 @@ def test_pair_segments_picks_the_same_pole(scene, rig):
     assert pair_segments([left], [right, fake_seg], rig) == [0]
     assert pair_segments([left], [fake_seg], rig) == [None]
     assert pair_segments([], [right], rig) == [] and pair_segments([left], [], rig) == [None]
+
+
+def _half_mask(mask: np.ndarray, keep: str) -> np.ndarray:
+    """The mask with one half of every row cut off at its middle (a network that missed a shadowed half)."""
+    out = mask.copy()
+    for v in range(mask.shape[0]):
+        c = np.flatnonzero(mask[v])
+        if c.size:
+            mid = (c[0] + c[-1]) // 2
+            if keep == "left":
+                out[v, mid:] = False
+            else:
+                out[v, :mid] = False
+    return out
+
+
+@pytest.mark.parametrize("keep", ["left", "right"])
+def test_half_mask_edges_snap_to_the_outline(scene, rig, keep):
+    """A mask that ends inside the pole: the edge moves to the outline's colour step, the 3D is right."""
+    left = describe_segment(_half_mask(scene.left_pole, keep))
+    right = describe_segment(_half_mask(scene.right_pole, keep))
+    p_true, d_true = _truth_at_centroid(rig, scene.pole, describe_segment(scene.left_pole).centroid)
+    bound = p_true[2] ** 2 * 0.25 / (rig.focal_px * rig.baseline)
+    plain = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, refine=False)
+    assert abs(plain.diameter - d_true) > 0.05  # the half mask alone measures half a pole
+    m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec())
+    assert m.extra["edges_snapped"] == [True, True]
+    assert abs(m.diameter - d_true) < 0.01
+    # the axis is the same line (the position's height along it follows the half mask's centroid)
+    d = m.position - scene.pole.base
+    off_axis = d - (d @ scene.pole.axis) * scene.pole.axis
+    assert np.linalg.norm(off_axis) < 3 * bound
+    assert m.left.bbox == left.bbox  # the 2D report stays the mask's
+
+
+def test_full_mask_edges_do_not_snap(scene):
+    """On a mask that reaches the outline, no edge moves (the outline is the strongest step)."""
+    assert snap_edges(describe_segment(scene.left_pole), scene.left_bgr) is None
+    assert snap_edges(describe_segment(scene.right_pole), scene.right_bgr) is None
