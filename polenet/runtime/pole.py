@@ -60,6 +60,7 @@ _OUTLIER_FLOOR_PX = 1.5      # edge points closer than this to their line are ne
 _MIN_PLANE_ANGLE_DEG = 0.5    # bisecting planes closer than this to parallel: no 3D axis
 _MIN_DEPTH_M = 0.2
 _MAX_DEPTH_M = 200.0
+_SNAP_RADIUS_AGREEMENT = 0.15  # snapped silhouettes: left and right cameras' radii within this fraction
 
 
 # ----------------------------------------------------------------------------------------------- 2D
@@ -721,13 +722,20 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
     """
     if refine and right_seg is not None and left_bgr is not None and right_bgr is not None:
         snapped = (snap_edges(left_seg, left_bgr), snap_edges(right_seg, right_bgr))
-        if snapped != (None, None):
-            ms = _measure_pole(snapped[0] or left_seg, snapped[1] or right_seg, left_bgr, right_bgr, rig,
-                               spec, sigma_px, method, refine)
-            if ms.measured and ms.diameter_ok is not False:
+        # a shadowed half is the pole's surface under the light, seen alike by both cameras: the same
+        # edge moves in both views. A background edge (a window beside a pole the colour of its wall)
+        # sits at another depth and shifts against the pole between the views: seen in one view only
+        # on the synthetic scenes; and the snapped silhouettes must agree on the radius in both views
+        sides = [None if s is None else (s.left_edge is not seg.left_edge, s.right_edge is not seg.right_edge)
+                 for s, seg in zip(snapped, (left_seg, right_seg))]
+        if sides[0] is not None and sides[0] == sides[1]:
+            ms = _measure_pole(snapped[0], snapped[1], left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
+            r_l, r_r = ms.extra.get("radius_left_m"), ms.extra.get("radius_right_m")
+            agree = (r_l is not None and r_r is not None
+                     and abs(r_l - r_r) <= _SNAP_RADIUS_AGREEMENT * max(r_l, r_r))
+            if ms.measured and ms.diameter_ok is not False and agree:
                 ms.left, ms.right = left_seg, right_seg  # the 2D report stays the mask's
-                ms.extra = {**(ms.extra or {}), "edges_snapped": [snapped[0] is not None,
-                                                                  snapped[1] is not None]}
+                ms.extra = {**(ms.extra or {}), "edges_snapped": list(sides[0])}
                 return ms
     m = _measure_pole(left_seg, right_seg, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
     if m.diameter_ok is not False or right_seg is None:

@@ -222,7 +222,7 @@ def test_half_mask_edges_snap_to_the_outline(scene, rig, keep):
     plain = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, refine=False)
     assert abs(plain.diameter - d_true) > 0.05  # the half mask alone measures half a pole
     m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec())
-    assert m.extra["edges_snapped"] == [True, True]
+    assert m.extra["edges_snapped"] == ([False, True] if keep == "left" else [True, False])
     assert abs(m.diameter - d_true) < 0.01
     # the axis is the same line (the position's height along it follows the half mask's centroid)
     d = m.position - scene.pole.base
@@ -235,3 +235,12 @@ def test_full_mask_edges_do_not_snap(scene):
     """On a mask that reaches the outline, no edge moves (the outline is the strongest step)."""
     assert snap_edges(describe_segment(scene.left_pole), scene.left_bgr) is None
     assert snap_edges(describe_segment(scene.right_pole), scene.right_bgr) is None
+
+
+def test_edge_moved_in_one_view_only_is_not_used(scene, rig):
+    """The same edge must move in both views (a background edge beside the pole moves in one only)."""
+    left = describe_segment(_half_mask(scene.left_pole, "left"))
+    right = describe_segment(scene.right_pole)
+    assert snap_edges(left, scene.left_bgr) is not None
+    m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec())
+    assert "edges_snapped" not in m.extra
