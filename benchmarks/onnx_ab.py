@@ -6,8 +6,10 @@ cancels most of that drift, which is what a graph-rewrite comparison needs::
 
     python benchmarks/onnx_ab.py OLD.onnx NEW.onnx [--pair LEFT RIGHT] [--runs 25] [--threads 2]
 
-The graph's pixel stage only (``run(["segment_mask"], ...)``, the stereo pair as a batch of 2, as the
-detector runs it), with the runtime's session options (:func:`polenet.export.parity.make_session`).
+The graph's pixel stage only, as the detector runs it: ``run(["segment_mask"(, "pole_prob")], ...)``
+(``pole_prob`` where both files have it), the stereo pair as a batch of 2, the runtime's session options
+(:func:`polenet.export.parity.make_session`). A format-1 file (five maps) and a format-2 file (the
+runtime's maps only) compare directly: onnxruntime runs every node of a graph whatever is asked for.
 Prints the median ms per pair of each (after 3 warm-up runs) and whether the outputs are identical.
 Default pair: the built-in 768x494 speed-benchmark pair (:func:`polenet.evaluate.peer.synthetic_pair`).
 """
@@ -42,22 +44,25 @@ def main() -> int:
         left, right = synthetic_pair()[:2]
     batch = np.stack([left, right]).astype(np.float32)
     sessions = {name: make_session(path, args.threads) for name, path in (("A", args.a), ("B", args.b))}
+    both = set.intersection(*({o.name for o in s.get_outputs()} for s in sessions.values()))
+    names = ["segment_mask", *(["pole_prob"] if "pole_prob" in both else [])]
     feeds, outs = {}, {}
     for name, s in sessions.items():
         width = next(i.shape[1] for i in s.get_inputs() if i.name == "features")
         feeds[name] = {"image": batch, "white_level": np.array([255.0], np.float32),
                        "features": np.zeros((0, width), np.float32)}
-        outs[name] = s.run(["segment_mask"], feeds[name])[0]
+        outs[name] = s.run(names, feeds[name])
     times = {name: [] for name in sessions}
     for i in range(args.runs + 3):
         for name, s in sessions.items():
             t = time.perf_counter()
-            s.run(["segment_mask"], feeds[name])
+            s.run(names, feeds[name])
             if i >= 3:
                 times[name].append((time.perf_counter() - t) * 1e3)
     for name, path in (("A", args.a), ("B", args.b)):
         print(f"{name} {path}: {statistics.median(times[name]):.1f} ms/pair (median of {args.runs})")
-    print("segment masks identical:", bool(np.array_equal(outs["A"], outs["B"])))
+    for n, a, b in zip(names, outs["A"], outs["B"]):
+        print(f"{n} identical:", bool(np.array_equal(a, b)))
     return 0
 
 

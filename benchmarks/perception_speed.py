@@ -4,7 +4,8 @@
 
 torch: eager, ``torch.no_grad``, hard (inference) forms, ``torch.set_num_threads(threads)``.
 onnxruntime: each stage exported alone with the dynamo exporter (opset 18, static 494x768), and the
-full pixel graph as ``polenet export`` writes it (dynamic sizes), ORT_ENABLE_EXTENDED,
+full pixel graph as ``polenet export`` writes it (dynamic sizes; format 2, the robot's, and
+format 1, ``--maps all``), ORT_ENABLE_EXTENDED,
 ``session.intra_op.allow_spinning = 0``, ``threads`` intra-op threads. Runtime-side NumPy/OpenCV work
 (components + top-K + Hu features) and the MLP are timed too. Medians of ``--runs`` runs after 3 warm-ups.
 """
@@ -109,21 +110,24 @@ def main() -> int:
             rows.append((name, eager, ort_ms))
             log.info("%-45s torch %7.2f ms   onnxruntime %7.2f ms", name, eager, ort_ms)
 
-        # the full pixel stage, as exported by `polenet export` (dynamic shapes, BGR raw input)
-        full = Path(tmp) / "model.onnx"
-        export_model(net, full, {})
-        sess = make_session(full, args.threads)
-        names = ["segment_mask", "colour_mask", "edges", "vlines", "hlines"]
+        # the full pixel stage, as exported by `polenet export` (dynamic shapes, BGR raw input): the
+        # robot's graph (format 2, segment_mask only) and the debugging one (format 1, five maps)
         batch = bgr[None].astype(np.float32)
         feed = {"image": batch, "white_level": np.array([255.0], np.float32), "features": np.zeros((0, 10), np.float32)}
-        eager = _median_ms(lambda: net.pixel_forward(img, hard=True), args.runs)
-        ort_ms = _median_ms(lambda: sess.run(names, feed), args.runs)
-        rows.append(("full pixel stage (exported graph)", eager, ort_ms))
-        log.info("%-45s torch %7.2f ms   onnxruntime %7.2f ms", rows[-1][0], eager, ort_ms)
         pair = np.concatenate([batch, batch[:, :, ::-1]])
-        ort_pair = _median_ms(lambda: sess.run(names, {**feed, "image": pair}), args.runs)
-        rows.append(("full pixel stage, stereo pair as batch 2 (per pair)", float("nan"), ort_pair))
-        log.info("%-45s onnxruntime %7.2f ms per pair", rows[-1][0], ort_pair)
+        eager = _median_ms(lambda: net.pixel_forward(img, hard=True, lines=False), args.runs)
+        eager_all = _median_ms(lambda: net.pixel_forward(img, hard=True), args.runs)
+        for maps, label, torch_ms in (("all", "format 1, five maps", eager_all), ("runtime", "format 2, segment_mask", eager)):
+            full = Path(tmp) / f"model-{maps}.onnx"
+            export_model(net, full, {}, maps=maps)
+            sess = make_session(full, args.threads)
+            names = [o.name for o in sess.get_outputs() if o.name != "scores"]
+            ort_ms = _median_ms(lambda: sess.run(names, feed), args.runs)
+            rows.append((f"full pixel stage (exported graph, {label})", torch_ms, ort_ms))
+            log.info("%-45s torch %7.2f ms   onnxruntime %7.2f ms", rows[-1][0], torch_ms, ort_ms)
+            ort_pair = _median_ms(lambda: sess.run(names, {**feed, "image": pair}), args.runs)
+            rows.append((f"full pixel stage, stereo pair as batch 2 (per pair, {label})", float("nan"), ort_pair))
+            log.info("%-45s onnxruntime %7.2f ms per pair", rows[-1][0], ort_pair)
 
         mask = sess.run(["segment_mask"], feed)[0][0]
         labels, stats = rt.label_top_k(mask, net.top_k, net.min_area)

@@ -4,8 +4,10 @@ Graph split (docs/perception.md): ONE graph with two independent paths.
 
 - inputs ``image`` ``(B, H, W, 3)`` float32, **BGR raw values** as OpenCV reads them (``img.astype(np.float32)``,
   uint8 or uint16 alike) and ``white_level`` ``(1,)`` float32 (255, 1023, 4095 or 65535:
-  :func:`polenet.imageio.white_level`); outputs the hard maps ``segment_mask``, ``colour_mask``, ``edges``,
-  ``vlines``, ``hlines``, each ``(B, H, W)`` uint8 0/1.
+  :func:`polenet.imageio.white_level`); outputs the hard map ``segment_mask`` ``(B, H, W)`` uint8 0/1
+  (graph format "2", ``maps="runtime"``, the default: nothing else is computed, the line stage is not
+  in the graph), or the five maps ``segment_mask``, ``colour_mask``, ``edges``, ``vlines``, ``hlines``
+  (format "1", ``maps="all"``, for debugging and parity checks).
 - input ``features`` ``(N, 10)`` float32 (:func:`polenet.runtime.features.segment_features`), output
   ``scores`` ``(N,)`` float32 probabilities (learned normalisation + MLP inside the graph).
 - models whose classifier takes the ``pixel_score`` feature: ``features`` is ``(N, 11)`` and the pixel
@@ -13,9 +15,10 @@ Graph split (docs/perception.md): ONE graph with two independent paths.
   over each segment.
 
 Connected components, top-K and Hu moments run between the two paths in OpenCV/NumPy
-(:mod:`polenet.runtime.features`); onnxruntime computes only the outputs asked for, so the runtime calls
-``run(pixel_outputs, {image, white_level, features: empty})`` then ``run(["scores"], {..., features})``
-(with a 8x8 dummy image: its cost is negligible). B, H, W and N are dynamic.
+(:mod:`polenet.runtime.features`); the runtime calls ``run(pixel_outputs, {image, white_level, features:
+empty})`` then ``run(["scores"], {..., features})`` (with a 8x8 dummy image: its cost is negligible).
+onnxruntime runs every node of the graph whatever outputs are asked for, which is why the robot's graph
+(format 2) holds only what the runtime reads. B, H, W and N are dynamic.
 """
 from __future__ import annotations
 
@@ -30,44 +33,62 @@ from torch import nn
 from polenet._version import __version__
 from polenet.atomic import atomic_path
 from polenet.perception.model import PolePerception
-from polenet.runtime.features import FEATURE_NAMES, HU_SCALES, MAP_OUTPUTS, N_FEATURES, PIXEL_SCORE
+from polenet.runtime.features import FEATURE_NAMES, FORMAT_MAPS, HU_SCALES, MAP_OUTPUTS, N_FEATURES, PIXEL_SCORE
 
-__all__ = ["InferenceGraph", "export_model", "PIXEL_OUTPUTS", "INPUT_ENCODING"]
+__all__ = ["InferenceGraph", "export_model", "graph_outputs", "PIXEL_OUTPUTS", "INPUT_ENCODING", "MAPS"]
 
 log = logging.getLogger(__name__)
 
-PIXEL_OUTPUTS = MAP_OUTPUTS  # the uint8 maps, in the runtime's order
+PIXEL_OUTPUTS = MAP_OUTPUTS  # the five uint8 maps of format 1, in output order
 INPUT_ENCODING = ("image: (B, H, W, 3) float32 BGR raw sensor values (uint8 or uint16 cast to float); "
                   "white_level: (1,) float32 full-scale value; features: (N, F) float32, F = len(feature_names)")
 OPSET = 18
-#: graph layout version, checked by the runtime (polenet.runtime.model.SUPPORTED_FORMATS)
-POLENET_FORMAT = "1"
+#: ``maps`` choice -> graph layout version (metadata ``polenet_format``, checked by
+#: polenet.runtime.model.SUPPORTED_FORMATS): "runtime" computes only what the detector reads
+MAPS = {"runtime": "2", "all": "1"}
+
+
+def graph_outputs(perception: PolePerception, maps: str = "runtime") -> list[str]:
+    """The output names of the graph :func:`export_model` writes for ``maps`` ("runtime" or "all")."""
+    if maps not in MAPS:
+        raise ValueError(f"maps must be one of {', '.join(MAPS)}, got {maps!r}")
+    return [*FORMAT_MAPS[MAPS[maps]], *(["pole_prob"] if perception.pixel_score else []), "scores"]
 
 
 class InferenceGraph(nn.Module):
-    """The exported computation: hard pixel stage + MLP on runtime-computed features."""
+    """The exported computation: hard pixel stage + MLP on runtime-computed features.
 
-    def __init__(self, perception: PolePerception) -> None:
+    Args:
+        perception: the model.
+        maps: ``"runtime"`` (format 2): outputs ``segment_mask`` (+ ``pole_prob``) and ``scores``, no
+            line stage; ``"all"`` (format 1): the five maps of :data:`PIXEL_OUTPUTS` first.
+    """
+
+    def __init__(self, perception: PolePerception, maps: str = "runtime") -> None:
         super().__init__()
+        if maps not in MAPS:
+            raise ValueError(f"maps must be one of {', '.join(MAPS)}, got {maps!r}")
         self.perception = perception
+        self.maps = maps
+        self.map_names = FORMAT_MAPS[MAPS[maps]]
 
     def forward(self, image: torch.Tensor, white_level: torch.Tensor, features: torch.Tensor):
         # transpose first, then reverse the 3 contiguous channel planes (reversing the interleaved last
         # axis is a strided Slice over every pixel)
         rgb = image.permute(0, 3, 1, 2).flip(1) / white_level.reshape(1, 1, 1, 1)  # (B, 3, H, W)
-        px = self.perception.pixel_forward(rgb.clamp(0.0, 1.0), hard=True)
-        maps = tuple(px[k if k != "colour_mask" else "colour"][:, 0].to(torch.uint8) for k in PIXEL_OUTPUTS)
+        px = self.perception.pixel_forward(rgb.clamp(0.0, 1.0), hard=True, lines=self.maps == "all")
+        maps = tuple(px[k if k != "colour_mask" else "colour"][:, 0].to(torch.uint8) for k in self.map_names)
         scores = self.perception.classify(features)  # (N,)
         if self.perception.pixel_score:
             return (*maps, px["pole_prob"][:, 0].to(torch.float32), scores)
         return (*maps, scores)
 
 
-def _metadata(perception: PolePerception, metadata: dict) -> dict[str, str]:
+def _metadata(perception: PolePerception, metadata: dict, maps: str) -> dict[str, str]:
     clf = perception.classifier
     meta = {
         "polenet_version": __version__,
-        "polenet_format": POLENET_FORMAT,
+        "polenet_format": MAPS[maps],
         "learned_bounds": json.dumps(perception.colour.bounds()),
         "hue_scale": "radians [0, 2pi)",
         "feature_names": json.dumps(list(FEATURE_NAMES) + ([PIXEL_SCORE] if perception.pixel_score else [])),
@@ -98,7 +119,8 @@ def _name_dims(model) -> None:
                 d.dim_param = names[d.dim_param]
 
 
-def export_model(perception: PolePerception, out_path: str | os.PathLike, metadata: dict | None = None) -> Path:
+def export_model(perception: PolePerception, out_path: str | os.PathLike, metadata: dict | None = None,
+                 maps: str = "runtime") -> Path:
     """Write ``perception`` as one ONNX file (dynamo exporter, opset 18), atomically.
 
     Args:
@@ -106,6 +128,9 @@ def export_model(perception: PolePerception, out_path: str | os.PathLike, metada
         out_path: target ``.onnx`` path; written via a temporary file and a rename.
         metadata: extra ``metadata_props`` (e.g. ``training_config``, ``data_hash``, ``model_name``);
             non-string values are stored as JSON.
+        maps: ``"runtime"`` (default): graph format 2, the pixel outputs the detector reads
+            (``segment_mask``, ``pole_prob`` for pixel_score models) and nothing else computed;
+            ``"all"``: format 1, also ``colour_mask``, ``edges``, ``vlines``, ``hlines`` (debugging, parity).
 
     Returns:
         the path written.
@@ -113,7 +138,8 @@ def export_model(perception: PolePerception, out_path: str | os.PathLike, metada
     import onnx
 
     out_path = Path(out_path)
-    graph = InferenceGraph(perception).eval()
+    outputs = graph_outputs(perception, maps)
+    graph = InferenceGraph(perception, maps).eval()
     # batch 2 in the example: torch.export specialises sizes 0 and 1
     example = (torch.rand(2, 64, 96, 3) * 255, torch.tensor([255.0]),
                torch.zeros(4, N_FEATURES + perception.pixel_score))
@@ -130,12 +156,12 @@ def export_model(perception: PolePerception, out_path: str | os.PathLike, metada
         onnx_program = torch.onnx.export(
             program, dynamo=True, opset_version=OPSET,
             input_names=["image", "white_level", "features"],
-            output_names=[*PIXEL_OUTPUTS, *(["pole_prob"] if perception.pixel_score else []), "scores"],
+            output_names=outputs,
             report=False, verbose=False,
         )
     model = onnx_program.model_proto
     _name_dims(model)
-    for key, value in _metadata(perception, metadata or {}).items():
+    for key, value in _metadata(perception, metadata or {}, maps).items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, value
     model.producer_name = "polenet"
@@ -143,5 +169,6 @@ def export_model(perception: PolePerception, out_path: str | os.PathLike, metada
     onnx.checker.check_model(model, full_check=True)
     with atomic_path(out_path) as tmp:
         onnx.save_model(model, os.fspath(tmp))
-    log.info("wrote %s (%d bytes)", out_path, out_path.stat().st_size)
+    log.info("wrote %s (format %s, %d nodes, %d bytes)", out_path, MAPS[maps], len(model.graph.node),
+             out_path.stat().st_size)
     return out_path

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import torch
 
-from polenet.export.onnx_export import PIXEL_OUTPUTS, InferenceGraph
+from polenet.export.onnx_export import MAPS, InferenceGraph
 
 __all__ = ["make_session", "parity_report"]
 
@@ -27,6 +27,9 @@ def parity_report(perception, path: str | os.PathLike, images: list[np.ndarray] 
                   white_level: float = 255.0, features: np.ndarray | None = None) -> dict:
     """Run both on the same inputs; count differing mask pixels and the largest score difference.
 
+    Compares the maps the file has (format 2: ``segment_mask``; format 1: all five) with torch's graph
+    of the same layout.
+
     Args:
         perception: the torch model.
         path: its exported ONNX file.
@@ -44,10 +47,15 @@ def parity_report(perception, path: str | os.PathLike, images: list[np.ndarray] 
     batch = np.stack([im.astype(np.float32) for im in images])
     wl = np.array([white_level], np.float32)
     sess = make_session(path)
+    fmt = sess.get_modelmeta().custom_metadata_map.get("polenet_format", "1")
+    layout = {f: m for m, f in MAPS.items()}.get(fmt)
+    if layout is None:
+        raise ValueError(f"{path}: graph format {fmt!r} is not one polenet export writes ({', '.join(MAPS.values())})")
+    graph = InferenceGraph(perception, layout).eval()
     out = sess.run(None, {"image": batch, "white_level": wl, "features": features.astype(np.float32)})
     with torch.no_grad():
-        ref = InferenceGraph(perception).eval()(torch.from_numpy(batch), torch.from_numpy(wl), torch.from_numpy(features))
-    report = {name: int((a != b.numpy()).sum()) for name, a, b in zip(PIXEL_OUTPUTS, out, ref)}
+        ref = graph(torch.from_numpy(batch), torch.from_numpy(wl), torch.from_numpy(features))
+    report = {name: int((a != b.numpy()).sum()) for name, a, b in zip(graph.map_names, out, ref)}
     report["pixels"] = int(batch.shape[0] * batch.shape[1] * batch.shape[2])
     report["scores_max_abs_diff"] = float(np.abs(out[-1] - ref[-1].numpy()).max()) if len(features) else 0.0
     if getattr(perception, "pixel_score", False):  # the float pole_prob output, just before scores

@@ -177,18 +177,20 @@ class PolePerception(nn.Module):
         return [self.edges.edge_low, self.edges.edge_high, self.lines.line_threshold]
 
     # -- stages ---------------------------------------------------------------------------------------
-    def pixel_forward(self, image: torch.Tensor, hard: bool = False) -> dict[str, torch.Tensor]:
+    def pixel_forward(self, image: torch.Tensor, hard: bool = False, lines: bool = True) -> dict[str, torch.Tensor]:
         """Pixel maps of one batch.
 
         Args:
             image: ``(B, 3, H, W)`` RGB float in [0, 1] (raw / white level: :func:`~polenet.perception.hsv.scale_raw`).
             hard: inference forms (0/1 maps, no gradient through the thresholds).
+            lines: run the line stage (``vlines``, ``hlines``); the segment mask does not depend on
+                it, and the robot's graph (export format 2) leaves it out.
 
         Returns:
             dict of ``(B, 1, H, W)`` maps in [0, 1]: ``colour`` (colour window), ``edges``,
-            ``vlines`` (80..100°), ``hlines`` (-10..10°), ``segment_mask`` (colour AND NOT edges);
-            with a PixelNet also ``pole_prob``, its soft probability (in both forms: the
-            ``pixel_score`` feature averages it).
+            ``vlines`` (80..100°) and ``hlines`` (-10..10°) when ``lines``, ``segment_mask`` (colour
+            AND NOT edges); with a PixelNet also ``pole_prob``, its soft probability (in both forms:
+            the ``pixel_score`` feature averages it).
         """
         _check_image(image)
         if hard:  # same values, fewer graph ops (no stack/split, no fmod): the exported path
@@ -206,9 +208,9 @@ class PolePerception(nn.Module):
             if soft is not None:
                 extra["pole_prob"] = soft
         edges = self.edges(value, hard=hard)
-        vlines, hlines = self.lines(edges, hard=hard)
-        return {"colour": colour, "edges": edges, "vlines": vlines, "hlines": hlines,
-                "segment_mask": _segment_mask(colour, edges), **extra}
+        if lines:
+            extra["vlines"], extra["hlines"] = self.lines(edges, hard=hard)
+        return {"colour": colour, "edges": edges, "segment_mask": _segment_mask(colour, edges), **extra}
 
     def label_segments(self, hard_mask: torch.Tensor, top_k: int | None = None) -> tuple[torch.Tensor, int]:
         """Top-K 8-connected components of the hard segment mask (OpenCV; no gradient).

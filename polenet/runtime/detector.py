@@ -99,7 +99,7 @@ class Detector:
             scale = self.max_side / max(h, w)
             size = (max(8, round(w * scale)), max(8, round(h * scale)))
             images = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in images]
-        outs = run_perception(self.model.session, images, wl, self.top_k, self.min_area, maps=("segment_mask",))
+        outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",))
         result = []
         for o in outs:
             labels, stats = o["labels"], o["stats"]

@@ -20,8 +20,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["HU_SCALES", "N_FEATURES", "FEATURE_NAMES", "PIXEL_SCORE", "MAP_OUTPUTS", "label_top_k", "hu_features",
-           "segment_features", "run_perception"]
+from polenet.errors import InputError
+
+__all__ = ["HU_SCALES", "N_FEATURES", "FEATURE_NAMES", "PIXEL_SCORE", "MAP_OUTPUTS", "FORMAT_MAPS", "label_top_k",
+           "hu_features", "segment_features", "run_perception"]
 
 HU_SCALES = np.array([1e-3, 1e-5, 1e-6, 1e-6, 1e-11, 1e-8, 1e-11])
 N_FEATURES = 10
@@ -110,32 +112,54 @@ def segment_features(labels: np.ndarray, k: int, stats: np.ndarray | None = None
     return feats.astype(np.float32), valid
 
 
+#: the uint8 maps of the format-1 graph layout (``polenet export --maps all``), in output order
 MAP_OUTPUTS = ("segment_mask", "colour_mask", "edges", "vlines", "hlines")
+#: the uint8 maps each graph layout (metadata ``polenet_format``) outputs; format 2, what ``polenet export``
+#: writes by default, computes only what the detector reads (``pole_prob`` besides, for pixel_score models)
+FORMAT_MAPS = {"1": MAP_OUTPUTS, "2": ("segment_mask",)}
 
 
-def run_perception(session, images_bgr: list[np.ndarray], white_level: float, top_k: int = 16,
-                   min_area: int = 50, maps: tuple[str, ...] = MAP_OUTPUTS) -> list[dict]:
+def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_k: int = 16,
+                   min_area: int = 50, maps: tuple[str, ...] | None = None) -> list[dict]:
     """Run an exported polenet model on images of one size (e.g. a stereo pair, as one batch).
 
     Args:
-        session: an ``onnxruntime.InferenceSession`` of a file written by ``polenet export``.
+        model: a :class:`~polenet.runtime.model.OnnxModel` (errors then name its file) or an
+            ``onnxruntime.InferenceSession`` of a file written by ``polenet export``.
         images_bgr: ``(H, W, 3)`` BGR uint8/uint16 arrays, all of the same size.
         white_level: full scale of the raw values (:func:`polenet.imageio.white_level`).
         top_k, min_area: as in the model's metadata (``top_k``, ``min_area``).
-        maps: the pixel maps to return (``segment_mask`` is always returned); the detector asks for
-            ``("segment_mask",)`` only. (Measured with the shipped models on the demo pair, 15 runs:
-            no difference in time beyond the noise, 55-70 ms per pair either way for hand-tuned.)
+        maps: the pixel maps to return (``segment_mask`` is always returned); ``None``: every map the
+            file outputs (all five of :data:`MAP_OUTPUTS` in a format-1 file, ``segment_mask`` alone in
+            a format-2 one). The detector asks for ``("segment_mask",)``. Asking a format-1 file for
+            fewer maps saves no time: onnxruntime runs every node of the graph whatever is asked for.
 
     Returns:
-        per image a dict: the five ``(H, W)`` uint8 maps (``segment_mask``, ``colour_mask``, ``edges``,
-        ``vlines``, ``hlines``), ``labels`` ``(H, W)`` int32, ``stats`` ``(n, 5)``, ``features``
-        ``(n, F)`` float32 (F = 10, or 11 with the model's ``pole_prob`` output, also returned) and
-        ``scores`` ``(n,)`` float32 of the ``n`` kept segments.
+        per image a dict: the requested ``(H, W)`` uint8 maps, ``labels`` ``(H, W)`` int32, ``stats``
+        ``(n, 5)``, ``features`` ``(n, F)`` float32 (F = 10, or 11 with the model's ``pole_prob``
+        output, also returned) and ``scores`` ``(n,)`` float32 of the ``n`` kept segments.
+
+    Raises:
+        ValueError: a map name that no polenet layout has, or images of different sizes.
+        InputError: a requested map that this file does not output (a format-2 file: export it with
+            ``polenet export ... --maps all`` for the debugging maps), naming the file.
     """
+    session = getattr(model, "session", model)
+    outputs = [o.name for o in session.get_outputs()]
+    available = set(outputs)
+    if maps is None:
+        maps = tuple(m for m in MAP_OUTPUTS if m in available)
     unknown = set(maps) - set(MAP_OUTPUTS)
     if unknown:
         raise ValueError(f"unknown map outputs {sorted(unknown)} (known: {', '.join(MAP_OUTPUTS)})")
     names = ("segment_mask",) + tuple(m for m in maps if m != "segment_mask")
+    missing = [m for m in names if m not in available]
+    if missing:
+        fmt = session.get_modelmeta().custom_metadata_map.get("polenet_format", "1")
+        raise InputError(getattr(model, "path", None),
+                         f"model has no {', '.join(missing)} output (graph format {fmt} computes only "
+                         f"{', '.join(outputs)}); export it with `polenet export SOURCE --maps all` "
+                         "for the debugging maps")
     width = next((i.shape[1] for i in session.get_inputs() if i.name == "features"), N_FEATURES)
     n_features = int(width) if isinstance(width, int) else N_FEATURES
     with_prob = n_features == N_FEATURES + 1

@@ -16,16 +16,18 @@ from pathlib import Path
 import numpy as np
 
 from polenet.errors import InputError
-from polenet.runtime.features import N_FEATURES
+from polenet.runtime.features import FORMAT_MAPS, N_FEATURES
 
 log = logging.getLogger(__name__)
 
 SHIPPED_MODELS = ("stereo", "photos", "hand-tuned")
 DEFAULT_MODEL = "stereo"
-#: model formats this runtime reads (metadata key ``polenet_format``)
-SUPPORTED_FORMATS = ("1",)
+#: model formats this runtime reads (metadata key ``polenet_format``): "1", the five uint8 maps
+#: (``polenet export --maps all``); "2", ``segment_mask`` only (what ``polenet export`` writes by default)
+SUPPORTED_FORMATS = ("1", "2")
 REQUIRED_INPUTS = {"image", "white_level", "features"}
-REQUIRED_OUTPUTS = {"segment_mask", "colour_mask", "edges", "vlines", "hlines", "scores"}
+#: outputs a file of each format must have (``pole_prob`` besides, for models with the pixel_score feature)
+REQUIRED_OUTPUTS = {fmt: {*maps, "scores"} for fmt, maps in FORMAT_MAPS.items()}
 
 
 def shipped_model_path(name: str) -> Path:
@@ -60,6 +62,7 @@ class OnnxModel:
         sha256: hex digest of the file.
         metadata: the model's ``metadata_props``; JSON values decoded.
         session: the ``onnxruntime.InferenceSession``.
+        format: the graph layout (``polenet_format``), one of :data:`SUPPORTED_FORMATS`.
     """
 
     name: str
@@ -67,6 +70,7 @@ class OnnxModel:
     sha256: str
     metadata: dict
     session: object
+    format: str = "1"
 
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, threads: int = 2) -> "OnnxModel":
@@ -100,7 +104,7 @@ class OnnxModel:
             raise InputError(path, f"model format {fmt!r} is not supported by this runtime (reads {', '.join(SUPPORTED_FORMATS)})")
         inputs = {i.name for i in session.get_inputs()}
         outputs = {o.name for o in session.get_outputs()}
-        if not REQUIRED_INPUTS <= inputs or not REQUIRED_OUTPUTS <= outputs:
+        if not REQUIRED_INPUTS <= inputs or not REQUIRED_OUTPUTS[fmt] <= outputs:
             raise InputError(path, f"model inputs/outputs {sorted(inputs)} -> {sorted(outputs)} are not those of a "
                                    "polenet perception model")
         metadata = {}
@@ -116,13 +120,18 @@ class OnnxModel:
                                    f"{len(names) if isinstance(names, list) else 'none'}: not a polenet model this runtime reads")
         if width == N_FEATURES + 1 and "pole_prob" not in outputs:
             raise InputError(path, "model takes the pixel_score feature but has no pole_prob output")
-        return cls(name=name, path=path, sha256=hashlib.sha256(data).hexdigest(), metadata=metadata, session=session)
+        return cls(name=name, path=path, sha256=hashlib.sha256(data).hexdigest(), metadata=metadata, session=session,
+                   format=fmt)
 
     def input_names(self) -> list[str]:
         return [i.name for i in self.session.get_inputs()]
 
     def output_names(self) -> list[str]:
         return [o.name for o in self.session.get_outputs()]
+
+    def map_names(self) -> list[str]:
+        """The uint8 pixel maps this file outputs (all five in format 1, ``segment_mask`` in format 2)."""
+        return list(FORMAT_MAPS[self.format])
 
     def run(self, feeds: dict[str, np.ndarray], outputs: list[str] | None = None) -> dict[str, np.ndarray]:
         names = outputs or self.output_names()

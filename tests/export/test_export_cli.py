@@ -40,13 +40,18 @@ def test_export_checkpoint(tmp_path):
 
 
 @pytest.mark.slow
-def test_export_config_and_hand_tuned(tmp_path):
+def test_export_config_and_hand_tuned(tmp_path, capsys):
     cfg = tmp_path / "baseline.yaml"
     cfg.write_text(yaml.safe_dump({"net_config": {"colour": {"hue_low": 5.9, "hue_high": 0.3}}}))
-    for source in (str(cfg), "hand-tuned"):
+    # the config in the default layout (format 2), hand-tuned with the debugging maps (format 1)
+    for source, maps, fmt in ((str(cfg), [], "2"), ("hand-tuned", ["--maps", "all"], "1")):
         out = tmp_path / f"{source[-5:]}.onnx"
-        assert main(["export", source, "--out", str(out), "--check"]) == 0
-        onnx.checker.check_model(onnx.load(str(out)))
+        assert main(["export", source, "--out", str(out), "--check", *maps]) == 0
+        parity = capsys.readouterr().out
+        model = onnx.load(str(out))
+        onnx.checker.check_model(model)
+        assert {p.key: p.value for p in model.metadata_props}["polenet_format"] == fmt
+        assert ("'vlines': 0" in parity) == (fmt == "1") and "'segment_mask': 0" in parity, parity
     meta = {p.key: p.value for p in onnx.load(str(tmp_path / ".yaml.onnx")).metadata_props}
     assert json.loads(meta["learned_bounds"])["hue_low"] == pytest.approx(5.9)
 

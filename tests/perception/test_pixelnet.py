@@ -63,8 +63,9 @@ def test_onnx_parity_with_front_end(tmp_path):
     path = export_model(net, tmp_path / "m.onnx")
     img = np.ascontiguousarray(skdata.astronaut()[::4, ::4, ::-1])  # real photo, BGR, 128x128
     report = parity_report(net, path, images=[img])
-    # hard masks: a pixel may flip only where the logit is within float error of 0
-    assert report["colour_mask"] <= report["pixels"] * 1e-3, report
+    # hard masks: a pixel may flip only where the logit is within float error of 0 (the default export,
+    # format 2, outputs segment_mask: the PixelNet-gated colour window AND NOT edges)
+    assert report["segment_mask"] <= report["pixels"] * 1e-3, report
     assert report["scores_max_abs_diff"] < 1e-4
 
 
@@ -141,6 +142,7 @@ def test_onnx_pixel_score_model_runs_in_the_runtime(pixel_score_onnx):
     net, path = pixel_score_onnx
     model = OnnxModel.load(path)
     assert model.metadata["feature_names"][-1] == "pixel_score" and "pole_prob" in model.output_names()
+    assert model.format == "2" and model.output_names() == ["segment_mask", "pole_prob", "scores"]
     img = np.ascontiguousarray(skdata.astronaut()[::4, ::4, ::-1])
     report = parity_report(net, path, images=[img])
     assert report["pole_prob_max_abs_diff"] < 1e-4 and report["scores_max_abs_diff"] < 1e-4

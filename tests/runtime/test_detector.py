@@ -52,6 +52,22 @@ def test_each_shipped_model_loads_and_runs(demo, name):
         assert 0 <= arm["pole"] < len(doc["poles"])
 
 
+@pytest.mark.parametrize("name", SHIPPED_MODELS)
+def test_shipped_models_compute_only_what_the_runtime_reads(name):
+    """Graph format 2: segment_mask (+ pole_prob for pixel_score models) and scores, no line stage."""
+    from polenet.runtime.model import OnnxModel
+
+    model = OnnxModel.load(name)
+    prob = ["pole_prob"] if len(model.metadata["feature_names"]) == 11 else []
+    assert model.format == "2" and model.output_names() == ["segment_mask", *prob, "scores"]
+    onnx = pytest.importorskip("onnx")
+    graph = onnx.load(str(model.path)).graph
+    inits = {t.name: tuple(t.dims) for t in graph.initializer}
+    # the line stage's two kernel banks are (angles, 1, 15, K) and (angles, 1, K, 15) convolutions
+    line_banks = [n.name for n in graph.node if n.op_type == "Conv" and 15 in inits.get(n.input[1], ())[2:]]
+    assert not line_banks
+
+
 def test_stereo_model_measures_the_demo_pole(demo):
     """The shipped model on the demo scene: the target pole found, its 3D within tolerance of the truth."""
     truth = json.loads((demo / "truth.json").read_text())
