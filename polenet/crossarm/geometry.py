@@ -52,6 +52,7 @@ _MIN_FACE_POINTS = 12
 _MIN_FACE_VIEW_COS = 0.17   # |cos| of the angle between view ray and face normal below this: edge-on
 _MOUNTING_SIGMA_DEG = 2.0   # how far an arm's face may be from parallel to the pole's axis (1 sigma)
 _MAX_STEREO_SIGMA_DEG = 3.0  # a stereo face plane alone is used when at least this certain
+_MAX_MOUNTING_SIGMA_DEG = 10.0  # the pole axis's uncertainty turned into the mounting normal's: above this, no normal
 _MAX_STEREO_SIGMA_FUSE_DEG = 1.0  # a stereo face plane less certain than this is not fused
 _MAX_MODEL_YAW_SIGMA_DEG = 1.0  # the mounting model's arm yaw must be at least this certain (1 sigma)
 _MODEL_SIGMA_M = 0.005     # the mounting model's own error (arm depth, a bolt's seat), 1 sigma
@@ -677,18 +678,57 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
             if n_mount @ c > 0:
                 n_mount = -n_mount
             out.extra["screw_direction_mounting"] = n_mount
+            sigma = mounting_sigma_deg(d, pole.axis, getattr(pole, "axis_cov", None))
+            if sigma is not None:
+                out.extra["screw_sigma_mounting_deg"] = sigma
+                if sigma > _MAX_MOUNTING_SIGMA_DEG:
+                    # the pole's 3D axis is too uncertain (nearly parallel back-projected planes at a
+                    # distance, ragged mask edges) for the normal made from it to be of use
+                    out.extra["screw_direction_reason"] = (
+                        f"pole axis too uncertain (mounting normal sigma {sigma:.1f} deg)")
+                    n_mount = None
         else:
             n_mount = None
-    out.screw_direction = _fuse_normals(stereo_normal, stereo_sigma, n_mount, d)
+    out.screw_direction = _fuse_normals(stereo_normal, stereo_sigma, n_mount, d,
+                                        out.extra.get("screw_sigma_mounting_deg"))
     return out
 
 
+def mounting_sigma_deg(arm_axis: np.ndarray, pole_axis: np.ndarray, pole_axis_cov: np.ndarray | None
+                       ) -> float | None:
+    """Standard deviation (degrees) of the mounting normal's rotation about the arm's axis.
+
+    The mounting normal is ``arm_axis x pole_axis`` normalised; its rotation about ``arm_axis`` is what
+    a pole-axis error moves (the screw direction's error), to first order ``g . delta_axis`` with ``g``
+    the numerical gradient, so its variance is ``g^T Sigma_axis g``. ``None`` without a covariance.
+    """
+    if pole_axis_cov is None:
+        return None
+    d = np.asarray(arm_axis, np.float64)
+    a = np.asarray(pole_axis, np.float64)
+    n0 = np.cross(d, a)
+    if np.linalg.norm(n0) < 1e-9:
+        return None
+    n0 /= np.linalg.norm(n0)
+    eps = 1e-6
+    g = np.zeros(3)
+    for j in range(3):
+        a2 = a.copy()
+        a2[j] += eps
+        n2 = np.cross(d, a2 / np.linalg.norm(a2))
+        n2 /= np.linalg.norm(n2)
+        g[j] = math.atan2(float(np.cross(n0, n2) @ d), float(n0 @ n2)) / eps
+    var = float(g @ np.asarray(pole_axis_cov, np.float64) @ g)
+    return math.degrees(math.sqrt(max(var, 0.0)))
+
+
 def _fuse_normals(stereo: np.ndarray | None, stereo_sigma: float | None, mounting: np.ndarray | None,
-                  axis: np.ndarray) -> np.ndarray | None:
+                  axis: np.ndarray, mounting_axis_sigma_deg: float | None = None) -> np.ndarray | None:
     """Inverse-variance mean of the face's rotation about the arm axis: stereo plane and mounting.
 
     Both normals are perpendicular to ``axis``; the stereo plane's rotation has the standard deviation
-    ``stereo_sigma`` (radians, from the fit), the mounting assumption ``_MOUNTING_SIGMA_DEG``. With one
+    ``stereo_sigma`` (radians, from the fit), the mounting assumption ``_MOUNTING_SIGMA_DEG`` combined
+    with ``mounting_axis_sigma_deg`` (the pole axis' uncertainty, :func:`mounting_sigma_deg`). With one
     of them only, that one (the stereo one only when its sigma is below ``_MAX_STEREO_SIGMA_DEG``).
     A stereo plane less certain than ``_MAX_STEREO_SIGMA_FUSE_DEG`` does not move the mounting normal:
     on the synthetic scenes its error was 20 degrees and more where its fitted sigma said 2
@@ -701,7 +741,8 @@ def _fuse_normals(stereo: np.ndarray | None, stereo_sigma: float | None, mountin
     if stereo is None or math.degrees(stereo_sigma) > _MAX_STEREO_SIGMA_FUSE_DEG:
         return mounting
     delta = math.atan2(float(np.cross(mounting, stereo) @ axis), float(mounting @ stereo))
-    sp2 = math.radians(_MOUNTING_SIGMA_DEG) ** 2
+    # the mounting assumption's own spread plus what the pole axis' uncertainty adds to its normal
+    sp2 = math.radians(_MOUNTING_SIGMA_DEG) ** 2 + math.radians(mounting_axis_sigma_deg or 0.0) ** 2
     if abs(delta) > 3.0 * math.sqrt(sp2 + stereo_sigma**2):
         log.debug("stereo face plane %.1f deg from the mounting normal: not used", math.degrees(delta))
         return mounting

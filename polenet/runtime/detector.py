@@ -183,6 +183,8 @@ class Detector:
             )
             if m is not None and m.measured:
                 det.position, det.position_cov, det.axis = m.position, m.position_cov, m.axis
+                if m.axis_cov is not None:
+                    det.extra["axis_cov"] = m.axis_cov
                 det.inclination_deg, det.diameter = m.inclination_deg, m.diameter
             elif m is not None and m.reason:
                 log.info("pole %s: 3D not measured: %s", det.left.bbox, m.reason)

@@ -602,6 +602,8 @@ class PoleMeasurement:
             cross-section) at the height of the left centroid, or ``None``.
         position_cov: (3, 3) m², first-order covariance of ``position`` from ``sigma_px`` edge noise.
         axis: (3,) unit vector along the pole pointing up (negative y), or ``None``.
+        axis_cov: (3, 3) first-order covariance of ``axis`` (unit vector, so rank 2), each edge line's
+            end points moved by the larger of ``sigma_px`` and that edge's RMS scatter about its line.
         inclination_deg: angle of ``axis`` from the left camera's -y axis, degrees, in [0, 180).
         diameter: metres at the position's height, or ``None``.
         diameter_ok: whether ``diameter`` is inside the spec's [min, max] (``None`` when no diameter).
@@ -615,6 +617,7 @@ class PoleMeasurement:
     position: np.ndarray | None = None
     position_cov: np.ndarray | None = None
     axis: np.ndarray | None = None
+    axis_cov: np.ndarray | None = None
     inclination_deg: float | None = None
     diameter: float | None = None
     diameter_ok: bool | None = None
@@ -660,9 +663,14 @@ def _planes_estimate(left: PoleSegment2D, right: PoleSegment2D, rig: StereoRig, 
     if est is None:
         return None, None, "the back-projected axis planes are (nearly) parallel"
     # first-order covariance: each edge line's two end points moved by sigma_px across the line
-    cols = []
+    edges = (left.left_edge, left.right_edge, right.left_edge, right.right_edge)
+    cols, acols = [], []
     for k, ((line, ends), K) in enumerate(fits):
         delta = sigma_px / float(0.5 * (K[0, 0] + K[1, 1]))  # pixels -> normalised units
+        # the axis' covariance takes each edge's own scatter about its line where that is larger than
+        # sigma_px (a ragged mask edge): the direction of a 3D axis from two nearly parallel planes is
+        # what that scatter moves most (docs/geometry.md)
+        scale = max(1.0, float(edges[k].rms_px) / sigma_px) if sigma_px > 0 else 1.0
         for e in range(2):
             col = []
             for sgn in (1.0, -1.0):
@@ -671,11 +679,16 @@ def _planes_estimate(left: PoleSegment2D, right: PoleSegment2D, rig: StereoRig, 
                 trial = list(lines)
                 trial[k] = _line_through(moved[0], moved[1])
                 r = _solve_planes(trial, c_l, c_r, cams)
-                col.append(None if r is None else r["position"])
+                col.append(r)
             if col[0] is None or col[1] is None:
                 return est, None, ""
-            cols.append((col[0] - col[1]) / 2.0)
+            cols.append((col[0]["position"] - col[1]["position"]) / 2.0)
+            da = col[0]["axis"] * np.sign(col[0]["axis"] @ est["axis"]) - col[1]["axis"] * np.sign(
+                col[1]["axis"] @ est["axis"])
+            acols.append(scale * da / 2.0)
     J = np.stack(cols, 1)  # (3, 8): position change per sigma of each end point
+    Ja = np.stack(acols, 1)
+    est["axis_cov"] = Ja @ Ja.T
     return est, J @ J.T, ""
 
 
@@ -792,6 +805,7 @@ def _measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left
     if not (_MIN_DEPTH_M <= pos[2] <= _MAX_DEPTH_M) or not np.all(np.isfinite(pos)):
         m.reason = f"axis depth {pos[2]:.3g} m is out of range (zero or negative disparity)"
         return m
+    m.axis_cov = est.get("axis_cov")
     m.extra = {"radius_left_m": est["radius_left"], "radius_right_m": est["radius_right"],
                "plane_angle_deg": est["plane_angle_deg"]}
     if method == "planes":

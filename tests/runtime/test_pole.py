@@ -244,3 +244,16 @@ def test_edge_moved_in_one_view_only_is_not_used(scene, rig):
     assert snap_edges(left, scene.left_bgr) is not None
     m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec())
     assert "edges_snapped" not in m.extra
+
+
+def test_axis_covariance_is_honest(scene, rig):
+    """axis_cov: symmetric, PSD, no spread along the (unit) axis itself, and the true axis within 3 sigma."""
+    left, right = describe_segment(scene.left_pole), describe_segment(scene.right_pole)
+    m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec())
+    S = m.axis_cov
+    assert S is not None and S.shape == (3, 3)
+    np.testing.assert_allclose(S, S.T, atol=1e-15)
+    assert np.all(np.linalg.eigvalsh(S) > -1e-12)
+    assert float(m.axis @ S @ m.axis) < 1e-3 * float(np.trace(S)) + 1e-15
+    err = math.acos(min(1.0, float(m.axis @ scene.pole.axis)))
+    assert err < 3.0 * math.sqrt(float(np.trace(S))) + 1e-4
