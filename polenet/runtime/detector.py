@@ -210,6 +210,9 @@ class Detector:
                 axis=arm.axis,
                 nuts=list(arm.nuts),
                 screw_direction=arm.screw_direction,
+                # documented extras (docs/geometry.md): the screw direction's uncertainty, why none
+                extra={k: arm.extra[k] for k in ("screw_sigma_mounting_deg", "screw_direction_reason")
+                       if k in arm.extra},
             ))
         t3 = time.perf_counter()
 
