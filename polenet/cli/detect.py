@@ -31,6 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="ONNX file from 'polenet export', or a shipped model: stereo (default), photos, hand-tuned")
     p.add_argument("--pole-spec", default=None,
                    help="pole-spec.yaml, or a shipped spec name (japanese-concrete, mexican-concrete)")
+    p.add_argument("--verify-threshold", type=float, default=None,
+                   help="in stereo pairs, also take segments scoring at least this (under the model's decision "
+                   "threshold) whose 3D confirms a pole (diameter in the pole spec, both cameras' radii agree); "
+                   "default: the model's stored value, if any, else off")
     p.add_argument("--out-dir", help="write OUT_DIR/<pair folder name>.json instead of PAIR_DIR/detections.json")
     p.add_argument("--json", help="with --left: write the result here (default: stdout)")
     p.add_argument("--overlay", action="store_true",
@@ -81,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"demo pair written to {pairs[0]}")
 
     spec = load_spec(args.pole_spec)
-    detector = Detector.load(args.model, spec=spec)  # one model load serves all pairs
+    # one model load serves all pairs
+    detector = Detector.load(args.model, spec=spec, verify_threshold=args.verify_threshold)
 
     if args.left:
         left = read_image(args.left)

@@ -22,6 +22,10 @@ def register(subparsers) -> None:
     p.add_argument("--name", default=None, help="model name stored in the metadata (default: from the source)")
     p.add_argument("--threshold", type=float, default=None,
                    help="decision threshold to store (default: the checkpoint's, calibrated on validation)")
+    p.add_argument("--verify-threshold", type=float, default=None,
+                   help="store a stereo verification threshold: in a stereo pair a segment scoring at least this "
+                   "(under the decision threshold) is a pole when its 3D confirms it (diameter in the pole spec, "
+                   "both cameras' radii agree); default: none stored (off)")
     p.add_argument("--maps", choices=("runtime", "all"), default="runtime",
                    help="pixel maps in the graph: 'runtime' (default, format 2) segment_mask (+ pole_prob) only, "
                    "nothing else computed; 'all' (format 1) also colour_mask, edges, vlines, hlines, for "
@@ -43,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if args.prune_maps is not None:
         extra = [flag for flag, on in (("SOURCE", args.source), ("--name", args.name),
                                        ("--threshold", args.threshold is not None),
+                                       ("--verify-threshold", args.verify_threshold is not None),
                                        ("--maps all", args.maps != "runtime"), ("--check", args.check)) if on]
         if extra:
             raise UsageError(f"--prune-maps converts a file as it is: drop {', '.join(extra)}")
@@ -65,6 +70,11 @@ def run(args: argparse.Namespace) -> int:
         if not 0.0 < args.threshold < 1.0:
             raise InputError(None, f"--threshold must be in (0, 1), got {args.threshold}")
         net.decision_threshold.fill_(float(args.threshold))
+    if args.verify_threshold is not None:
+        if not 0.0 < args.verify_threshold < float(net.decision_threshold):
+            raise InputError(None, f"--verify-threshold must be in (0, the decision threshold "
+                                   f"{float(net.decision_threshold):.3g}), got {args.verify_threshold}")
+        meta["verify_threshold"] = repr(float(args.verify_threshold))
     path = export_model(net, args.out, meta, maps=args.maps)
     if args.check:
         from polenet.export.parity import parity_report

@@ -45,6 +45,18 @@ class _Segments:
         return [x, y, x + w, y + h]
 
 
+#: a low-scoring stereo candidate is verified when its two cameras' radii agree within this fraction
+VERIFY_RADIUS_AGREEMENT = 0.10
+
+
+def _verified(m) -> bool:
+    """A pole measurement that confirms a pole: measured, diameter in the spec, radii that agree."""
+    if m is None or not m.measured or m.diameter_ok is not True:
+        return False
+    r_l, r_r = m.extra.get("radius_left_m"), m.extra.get("radius_right_m")
+    return r_l is not None and r_r is not None and abs(r_l - r_r) <= VERIFY_RADIUS_AGREEMENT * max(r_l, r_r)
+
+
 class Detector:
     """The runtime detector.
 
@@ -54,15 +66,22 @@ class Detector:
         spec: the pole spec (diameter gate, cross-arm sizes, nut offsets).
         threshold: the decision threshold; ``None`` takes the model's own (metadata).
         sigma_px: pixel noise used for the covariances.
+        verify_threshold: in a stereo pair, a segment scoring at least this (but under ``threshold``)
+            is a pole when its stereo measurement verifies it: paired with a right segment, measured
+            in 3D, the diameter inside the pole spec's range and the two cameras' radii within
+            ``VERIFY_RADIUS_AGREEMENT`` of each other (a pole is round). ``None`` takes the model's
+            metadata ``verify_threshold`` where it has one, else ``threshold`` (off).
     """
 
     def __init__(self, model: OnnxModel, rig: StereoRig | None = None, spec: PoleSpec | None = None,
-                 threshold: float | None = None, sigma_px: float = 0.25):
+                 threshold: float | None = None, sigma_px: float = 0.25, verify_threshold: float | None = None):
         self.model = model
         self.rig = rig
         self.spec = spec if spec is not None else load_spec(None)
         meta = model.metadata
         self.threshold = float(threshold if threshold is not None else meta.get("decision_threshold", 0.5))
+        vt = verify_threshold if verify_threshold is not None else meta.get("verify_threshold")
+        self.verify_threshold = min(self.threshold, float(vt)) if isinstance(vt, (int, float)) else self.threshold
         self.top_k = int(meta.get("top_k", 16))
         self.min_area = int(meta.get("min_area", 50))
         # the model was trained on images no larger than this (longest side); the perception runs at
@@ -74,12 +93,13 @@ class Detector:
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, rig: StereoRig | None = None,
              spec: PoleSpec | str | os.PathLike | None = None, threshold: float | None = None,
-             threads: int = 2) -> "Detector":
+             threads: int = 2, verify_threshold: float | None = None) -> "Detector":
         """Load an exported ONNX model (a file, or a shipped name: ``stereo``, ``photos``, ``hand-tuned``;
         ``None``: ``stereo``)."""
         if spec is not None and not isinstance(spec, PoleSpec):
             spec = load_spec(spec)
-        return cls(OnnxModel.load(model, threads=threads), rig=rig, spec=spec, threshold=threshold)
+        return cls(OnnxModel.load(model, threads=threads), rig=rig, spec=spec, threshold=threshold,
+                   verify_threshold=verify_threshold)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -150,17 +170,20 @@ class Detector:
         seg_l = segs[0]
         seg_r = segs[1] if right is not None else None
 
-        def poles_of(seg: _Segments) -> list[int]:
-            idx = [i for i in range(len(seg.scores)) if seg.scores[i] >= self.threshold]
+        stereo = rig is not None and right is not None
+        # in a stereo pair, segments down to verify_threshold are candidates that the 3D must confirm
+        low = self.verify_threshold if stereo else self.threshold
+
+        def poles_of(seg: _Segments, t: float) -> list[int]:
+            idx = [i for i in range(len(seg.scores)) if seg.scores[i] >= t]
             return sorted(idx, key=lambda i: -seg.scores[i])
 
-        left_idx = poles_of(seg_l)
-        right_idx = poles_of(seg_r) if seg_r is not None else []
+        left_idx = poles_of(seg_l, low)
+        right_idx = poles_of(seg_r, low) if seg_r is not None else []
         left_desc = [describe_segment(seg_l.mask(i)) for i in left_idx]
         right_desc = [describe_segment(seg_r.mask(j)) for j in right_idx] if seg_r is not None else []
         pairing = (pair_segments(left_desc, right_desc, rig) if rig is not None and right_desc
                    else [None] * len(left_desc))
-        stereo = rig is not None and right is not None
 
         poles: list[PoleDetection] = []
         measurements = []
@@ -168,7 +191,13 @@ class Detector:
             ld = left_desc[n]
             j = pairing[n]
             rd = right_desc[j] if j is not None else None
+            if seg_l.scores[i] < self.threshold and rd is None:
+                continue  # a low-scoring candidate needs its stereo verification: no right segment
             m = measure_pole(ld, rd, left, right, rig, self.spec, self.sigma_px) if stereo else None
+            if seg_l.scores[i] < self.threshold and not _verified(m):
+                log.info("segment %s: score %.2f under %.2f and not verified in 3D: not a pole",
+                         seg_l.bbox(i), seg_l.scores[i], self.threshold)
+                continue
             if m is not None and m.diameter_ok is False:
                 log.info("segment %s: stereo diameter %.3f m outside the spec's [%.2f, %.2f]: not a pole",
                          seg_l.bbox(i), m.diameter, self.spec.diameter_min_m, self.spec.diameter_max_m)

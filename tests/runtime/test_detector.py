@@ -204,3 +204,18 @@ sys.exit(main(['detect', '--left', {str(demo / 'left.png')!r}, '--json', {str(de
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_stereo_verification_admits_a_low_scoring_pole(demo):
+    """Under the decision threshold but above verify_threshold, a segment is a pole only when its stereo
+    measurement confirms it (paired, measured, diameter in the spec, both cameras' radii agree)."""
+    rig = StereoRig.load(demo / "calib.yaml")
+    left, right = cv2.imread(str(demo / "left.png")), cv2.imread(str(demo / "right.png"))
+    strict = Detector.load("stereo", rig=rig, threshold=0.999)
+    assert strict.verify_threshold == 0.999  # off unless asked for (the shipped file has none)
+    assert not strict.detect(left, right).poles
+    verifying = Detector.load("stereo", rig=rig, threshold=0.999, verify_threshold=0.3)
+    poles = verifying.detect(left, right).poles
+    assert len(poles) == 1 and poles[0].score < 0.999 and poles[0].diameter is not None
+    # a single photo has no 3D to verify with: the decision threshold alone
+    assert not verifying.detect(left).poles
