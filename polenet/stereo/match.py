@@ -20,17 +20,24 @@ How it works, for a rig of any kind (unrectified, distorted):
    cost wins. ``aggregation="none"`` instead takes the best NCC of the left window against every
    right window of the row (the seeds' method; ``slant`` and ``symmetric`` re-score its peaks).
 4. Sub-pixel: a parabola through the costs, then Gauss-Newton on the continuous shift (and, with
-   ``refine_slopes``, the disparity's two slopes across the window) that maximise the zero-mean NCC,
-   with the window's pixels weighted by their colour likeness to the centre pixel and their
-   distance from it (adaptive support weights, Yoon & Kweon 2006; ``support="box"`` gives plain
-   weights). The score is that NCC.
+   ``refine_slopes``, the disparity's two slopes across the window; with ``refine_vertical`` a
+   vertical offset of the right window, against rows that the rectification left a fraction of a
+   pixel apart) that maximise the zero-mean NCC, with the window's pixels weighted by their colour
+   likeness to the centre pixel and their distance from it (adaptive support weights, Yoon & Kweon
+   2006; ``support="box"`` gives plain weights). With aggregation the weights are iteratively
+   re-computed: symmetric (times the right pixel's colour likeness to the right window's centre) and
+   robust (Tukey's biweight of each pixel's residual, ``robust``), so that a foreground edge or a
+   highlight that covers part of one window only loses its weight; the refinement also starts 1 px
+   either side of the parabola and from the own minimum of each aggregation path that disagrees with
+   the sum (kept when its NCC is ``switch_margin`` higher). The score is that NCC.
 5. Refusals, each with a reason code (:class:`Refusal`): window off the image or outside the valid
    rectified area; flat texture (window standard deviation below ``min_texture`` of full scale);
    NCC below ``min_score``; an ambiguous second candidate (aggregated cost ratio ``best / second >
    max_ambiguity``, or its NCC within ``min_margin`` of the match's; without aggregation
    ``(1 - best) / (1 - second) > max_ambiguity`` on NCC peaks); a failed left-right check (the right
    pixel, matched back along the left row over the whole range, lands more than ``lr_tolerance``
-   pixels from where it started); a refinement that wanders more than 1 px.
+   pixels from where it started; with aggregation also the refined right window, refined back into
+   the left image, more than ``lr_subpixel`` pixels away); a refinement that wanders more than 1 px.
 6. The rectified right position is mapped back to the original right image through the right
    camera's distortion model.
 
@@ -85,6 +92,10 @@ class MatchResult:
         ambiguity: (N,) float64 the cost ratio of the ambiguity test, best / second (``aggregation="sgm"``:
             aggregated costs; ``"none"``: ``(1 - best NCC) / (1 - second NCC)``); 0 when there is no
             second candidate, NaN where the test was not reached.
+        path_agreement: (N,) float64, ``aggregation="sgm"`` only: how many of the 8 aggregation paths have
+            their own minimum within 1 px of the summed cost's (8 on a plain surface; few near a depth
+            edge, where the paths from either side disagree); NaN where not reached, None without
+            aggregation.
     """
 
     right_uv: np.ndarray
@@ -93,6 +104,7 @@ class MatchResult:
     disparity: np.ndarray
     second: np.ndarray
     ambiguity: np.ndarray | None = None
+    path_agreement: np.ndarray | None = None
 
     @property
     def matched(self) -> np.ndarray:
@@ -169,6 +181,24 @@ class StereoMatcher:
             census transform, against pixel noise; 0 for none.
         refine_slopes: with aggregation, refine the disparity's horizontal and vertical slopes across
             the window together with the shift (an affine window, for slanted surfaces).
+        refine_vertical: with aggregation, also refine a vertical offset of the right window (at most
+            ``max_vertical`` px), a nuisance parameter against a rectification that leaves the rows a
+            fraction of a pixel apart (Middlebury's pairs: 0.1-0.3 px); the returned right pixel stays
+            on the rectified row.
+        max_vertical: pixels, the bound of that vertical offset.
+        robust: with aggregation, the Tukey biweight cutoff of the refinement, in robust standard
+            deviations of the window's residuals (iteratively reweighted: pixels that do not fit, such
+            as a foreground edge that covers part of the right window, a highlight, lose their weight);
+            0 for plain weighted least squares. With ``support="adaptive"`` the refinement's weights
+            are also symmetric: the left window's support weights times each right-window pixel's
+            colour likeness to the right window's centre.
+        switch_margin: with aggregation, the minimum of each of the 8 paths that lies more than 1 px
+            from the summed minimum is refined too, and replaces the match when its NCC is higher by
+            more than this (at a depth edge the paths that come from the point's own surface are the
+            ones that are right); ``inf`` to keep the summed minimum.
+        lr_subpixel: with aggregation, pixels: the refined right window, refined back into the left
+            image from the refined match (with the right window's own support weights), must land
+            this close to the left pixel; ``inf`` for the integer check (``lr_tolerance``) alone.
 
     Raises:
         ValueError: for out-of-range arguments or a rig whose baseline is not horizontal.
@@ -179,7 +209,9 @@ class StereoMatcher:
                  min_margin: float = 0.02, lr_tolerance: float = 1.0, refine_iterations: int = 5,
                  support: str = "adaptive", gamma_colour: float = 12.0, gamma_space: float | None = None,
                  slant: bool = False, symmetric: bool = False, aggregation: str = "sgm", path_length: int = 32,
-                 penalties: tuple[int, int] = (10, 120), census_blur: float = 0.7, refine_slopes: bool = True):
+                 penalties: tuple[int, int] = (10, 120), census_blur: float = 0.7, refine_slopes: bool = True,
+                 refine_vertical: bool = True, max_vertical: float = 1.5, robust: float = 3.0,
+                 switch_margin: float = 0.05, lr_subpixel: float = 0.75):
         if int(window) != window or window < 3 or window % 2 == 0:
             raise ValueError(f"window must be an odd integer >= 3, got {window}")
         if not (min_depth > 0) or not (max_depth > min_depth):
@@ -217,6 +249,19 @@ class StereoMatcher:
             raise ValueError(f"census_blur must be >= 0, got {census_blur}")
         self.census_blur = float(census_blur)
         self.refine_slopes = bool(refine_slopes)
+        self.refine_vertical = bool(refine_vertical)
+        if not max_vertical >= 0:
+            raise ValueError(f"max_vertical must be >= 0, got {max_vertical}")
+        self.max_vertical = float(max_vertical)
+        if not robust >= 0:
+            raise ValueError(f"robust must be >= 0 (0 = off), got {robust}")
+        self.robust = float(robust)
+        if not switch_margin >= 0:
+            raise ValueError(f"switch_margin must be >= 0, got {switch_margin}")
+        self.switch_margin = float(switch_margin)
+        if not lr_subpixel > 0:
+            raise ValueError(f"lr_subpixel must be positive, got {lr_subpixel}")
+        self.lr_subpixel = float(lr_subpixel)
         self.slant = bool(slant)
         self.symmetric = bool(symmetric)
         self._shears = np.array([-0.3, -0.15, 0.0, 0.15, 0.3])
@@ -320,8 +365,9 @@ class StereoMatcher:
         r = self.window // 2
 
         if self.aggregation == "sgm":
-            shift, score, second, ambiguity = self._match_sgm(Lr, Rr, Lc, valid_l, valid_r, xy, s0, s1, opts, reason)
-            return self._result(xy, shift, score, reason, second, ambiguity)
+            shift, score, second, ambiguity, agreement = self._match_sgm(Lr, Rr, Lc, Rc, valid_l, valid_r, xy, s0,
+                                                                         s1, opts, reason)
+            return self._result(xy, shift, score, reason, second, ambiguity, agreement)
 
         # ---- forward search: left window against every right window of the row
         fwd = _search(Lr, Rr, Lc, valid_l, valid_r, xy, s0, s1, opts, reason, self.min_texture * 255.0)
@@ -387,7 +433,7 @@ class StereoMatcher:
         return self._result(xy, shift, score, reason, second, ambiguity)
 
     def _result(self, xy: np.ndarray, shift: np.ndarray, score: np.ndarray, reason: np.ndarray,
-                second: np.ndarray, ambiguity: np.ndarray) -> MatchResult:
+                second: np.ndarray, ambiguity: np.ndarray, agreement: np.ndarray | None = None) -> MatchResult:
         n = xy.shape[0]
         ok = reason == Refusal.OK
         right_uv = np.full((n, 2), np.nan)
@@ -397,12 +443,14 @@ class StereoMatcher:
             right_uv[ok] = self._unrectify_right(rect_right)
         disparity = np.where(ok, -shift, np.nan)
         return MatchResult(right_uv=right_uv, score=np.where(ok, np.clip(score, -1.0, 1.0), np.nan),
-                           reason=reason, disparity=disparity, second=second, ambiguity=ambiguity)
+                           reason=reason, disparity=disparity, second=second, ambiguity=ambiguity,
+                           path_agreement=agreement)
 
-    def _match_sgm(self, Lr: np.ndarray, Rr: np.ndarray, Lc: np.ndarray, valid_l: np.ndarray | None,
-                   valid_r: np.ndarray | None, xy: np.ndarray, s0: int, s1: int, opts: _SearchOptions,
-                   reason: np.ndarray):
-        """Shift (N,), NCC score (N,) and second-candidate NCC (N,) by semi-global aggregation; sets ``reason``."""
+    def _match_sgm(self, Lr: np.ndarray, Rr: np.ndarray, Lc: np.ndarray, Rc: np.ndarray,
+                   valid_l: np.ndarray | None, valid_r: np.ndarray | None, xy: np.ndarray, s0: int, s1: int,
+                   opts: _SearchOptions, reason: np.ndarray):
+        """Shift, NCC score, second-candidate NCC, ambiguity ratio and path agreement (all (N,)) by
+        semi-global aggregation; sets ``reason``."""
         n = xy.shape[0]
         r = opts.r
         size = 2 * r + 1
@@ -411,14 +459,15 @@ class StereoMatcher:
         score = np.full(n, np.nan)
         second = np.full(n, np.nan)
         ambiguity = np.full(n, np.nan)
+        agreement = np.full(n, np.nan)
         s0, s1 = max(s0, 2 * r - (w - 1)), min(s1, (w - 1) - 2 * r)  # shifts that can keep a window inside
         if s1 - s0 < 2:
             reason[reason == Refusal.OK] = Refusal.OFF_IMAGE
-            return shift, score, second, ambiguity
+            return shift, score, second, ambiguity, agreement
         lo, hi, weights = _prepare_templates(Lr, Lc, valid_l, xy, s0, s1, opts, reason, self.min_texture * 255.0)
         idx = np.flatnonzero(reason == Refusal.OK)
         if not idx.size:
-            return shift, score, second, ambiguity
+            return shift, score, second, ambiguity, agreement
         cx = np.rint(xy[idx, 0]).astype(np.int64)
         cy = np.rint(xy[idx, 1]).astype(np.int64)
         # census codes on the rows that the points' paths cross
@@ -445,18 +494,21 @@ class StereoMatcher:
         span = s1 - s0 + 1
         shifts = s0 + np.arange(span)
 
-        # ---- forward: aggregated cost of every shift at the left point
-        S = _sgm_point_costs(code_l, code_r, census_ok[1], cx, cy, s0, s1, k, p1, p2, bits)
+        # ---- forward: aggregated cost of every shift at the left point, and each path's own minimum
+        S, paths = _sgm_point_costs(code_l, code_r, census_ok[1], cx, cy, s0, s1, k, p1, p2, bits,
+                                    with_paths=True)
         valid = (shifts[None, :] >= lo[idx, None]) & (shifts[None, :] <= hi[idx, None])
         if window_ok[1] is not None:
             valid &= window_ok[1][cy[:, None], np.clip(cx[:, None] + shifts[None, :], 0, w - 1)]
         kk, off, best, sec, sec_k = _cost_minima(S, valid)
+        path_k = np.argmin(np.where(valid[:, None, :], paths, np.iinfo(paths.dtype).max), axis=2)  # (M, 8)
         dead = ~np.isfinite(best)
         reason[idx[dead]] = Refusal.OFF_IMAGE
         with np.errstate(invalid="ignore", divide="ignore"):
             ratio = np.where(np.isfinite(sec), best / np.maximum(sec, 1e-12), 0.0)
         reason[idx[~dead & (ratio > self.max_ambiguity)]] = Refusal.AMBIGUOUS
         ambiguity[idx] = np.where(dead, np.nan, ratio)
+        agreement[idx] = np.where(dead, np.nan, (np.abs(path_k - kk[:, None]) <= 1).sum(axis=1))
         has_sec = ~dead & np.isfinite(sec)
         if has_sec.any():  # the NCC of the second candidate, for MatchResult.second
             j = idx[has_sec]
@@ -465,44 +517,81 @@ class StereoMatcher:
             px, py = xy[j, 0, None] + dx, xy[j, 1, None] + dy
             second[j] = _weighted_ncc(_bilinear(Lr, px, py), _bilinear(Rr, px + (s0 + sec_k[has_sec])[:, None], py),
                                       weights[j].astype(np.float64))
-        s_int = s0 + kk
-        shift[idx] = s_int + off
+        shift[idx] = s0 + kk + off
         keep = reason[idx] == Refusal.OK
-        idx, cx, cy, s_int = idx[keep], cx[keep], cy[keep], s_int[keep]
+        idx, path_k, kk = idx[keep], path_k[keep], kk[keep]
+
+        # ---- sub-pixel: robust Gauss-Newton on the weighted zero-mean NCC, from the aggregated cost's
+        # parabola, from +-1 px beside it, and from each path's own minimum where it lies elsewhere
+        if idx.size:
+            guide_r = Rc if opts.adaptive else None
+            refine = dict(iterations=self.refine_iterations, gamma_colour=self.gamma_colour,
+                          slopes=self.refine_slopes, vertical=self.refine_vertical, robust=self.robust,
+                          max_vertical=self.max_vertical)
+            m = idx.size
+            owner, start = [np.arange(m)], [shift[idx]]
+            if self.refine_iterations:
+                owner += [np.arange(m), np.arange(m)]
+                start += [shift[idx] - 1.0, shift[idx] + 1.0]
+                if np.isfinite(self.switch_margin):
+                    tried = np.empty((m, 0), np.int64)
+                    for q in range(path_k.shape[1]):  # paths whose minimum is elsewhere (and not yet tried)
+                        alt = (np.abs(path_k[:, q] - kk) > 1) & np.all(np.abs(tried - path_k[:, q:q + 1]) > 1, axis=1)
+                        tried = np.concatenate([tried, np.where(alt, path_k[:, q], -10**6)[:, None]], axis=1)
+                        owner.append(np.flatnonzero(alt))
+                        start.append((s0 + path_k[alt, q]).astype(np.float64))
+            owner, start = np.concatenate(owner), np.concatenate(start)
+            s_, n_, c_ = _refine_robust(Lr, Rr, guide_r, xy[idx[owner]], start, weights[idx[owner]], r, **refine)
+            fixed, ncc, conv = s_[:m].copy(), n_[:m].copy(), c_[:m].copy()
+            for lo_, hi_ in ((m, 2 * m), (2 * m, 3 * m)) if self.refine_iterations else ():
+                # +-1 px: the better converged optimum of the same neighbourhood
+                better = c_[lo_:hi_] & (~conv | (n_[lo_:hi_] > ncc))
+                fixed[better], ncc[better], conv[better] = s_[lo_:hi_][better], n_[lo_:hi_][better], True
+            if owner.size > 3 * m:  # the paths' own minima: kept when clearly better
+                j, sa, na, ca = owner[3 * m:], s_[3 * m:], n_[3 * m:], c_[3 * m:]
+                best_alt = np.full(m, -np.inf)
+                np.maximum.at(best_alt, j[ca], na[ca])
+                pick = ca & (na == best_alt[j]) & (na > ncc[j] + self.switch_margin)
+                jb = j[pick]
+                fixed[jb], ncc[jb], conv[jb] = sa[pick], na[pick], True
+            shift[idx[conv]] = fixed[conv]
+            score[idx] = ncc
+            reason[idx[~conv]] = Refusal.REFINEMENT
+            idx = idx[conv]
 
         # ---- left-right: the right pixel's aggregated cost over the whole range, back along the left row
         if idx.size:
-            xr = cx + s_int
-            S_back = _sgm_point_costs(code_r, code_l, census_ok[0], xr, cy, -s1, -s0, k, p1, p2, bits)
+            s_int = np.rint(shift[idx]).astype(np.int64)
+            cxi, cyi = np.rint(xy[idx, 0]).astype(np.int64), np.rint(xy[idx, 1]).astype(np.int64)
+            xr = cxi + s_int
+            S_back = _sgm_point_costs(code_r, code_l, census_ok[0], xr, cyi, -s1, -s0, k, p1, p2, bits)
             back = -s1 + np.arange(span)
             vb = (xr[:, None] + back[None, :] >= r) & (xr[:, None] + back[None, :] <= w - 1 - r)
             if window_ok[0] is not None:
-                vb &= window_ok[0][cy[:, None], np.clip(xr[:, None] + back[None, :], 0, w - 1)]
+                vb &= window_ok[0][cyi[:, None], np.clip(xr[:, None] + back[None, :], 0, w - 1)]
             kb = _cost_minima(S_back, vb)[0]
             fail = np.abs(back[kb] + s_int) > self.lr_tolerance
             reason[idx[fail]] = Refusal.LEFT_RIGHT
             idx = idx[~fail]
+        # ... and at sub-pixel precision: the refined right window refined back into the left image
+        if idx.size and self.refine_iterations and np.isfinite(self.lr_subpixel):
+            xr = xy[idx].copy()
+            xr[:, 0] += shift[idx]
+            sub = np.zeros(idx.size, np.uint8)  # the right windows' own support weights (no texture test)
+            weights_r = _prepare_templates(Rr, Rc, None, xr, -s1, -s0, opts, sub, -1.0)[2]
+            back, _, conv = _refine_robust(Rr, Lr, Lc if opts.adaptive else None, xr, -shift[idx], weights_r, r,
+                                           **refine)
+            fail = (sub != Refusal.OK) | ~conv | ~(np.abs(back + shift[idx]) <= self.lr_subpixel)
+            reason[idx[fail]] = Refusal.LEFT_RIGHT
+            idx = idx[~fail]
 
-        # ---- sub-pixel: Gauss-Newton on the weighted zero-mean NCC, from the aggregated cost's parabola
         if idx.size:
-            if self.refine_iterations:
-                fn = _refine_affine if self.refine_slopes else _refine
-                refined, ncc, conv = fn(Lr, Rr, xy[idx], shift[idx], weights[idx], r, self.refine_iterations)
-                if self.refine_slopes and not conv.all():  # slopes ill-posed (weak texture): shift alone
-                    j = np.flatnonzero(~conv)
-                    refined[j], ncc[j], conv[j] = _refine(Lr, Rr, xy[idx[j]], shift[idx[j]], weights[idx[j]], r,
-                                                          self.refine_iterations)
-                shift[idx[conv]] = refined[conv]
-                score[idx] = ncc
-                reason[idx[~conv]] = Refusal.REFINEMENT
-            else:
-                score[idx] = _refine(Lr, Rr, xy[idx], shift[idx], weights[idx], r, 0)[1]
-            low = (reason[idx] == Refusal.OK) & ~(score[idx] >= self.min_score)
+            low = ~(score[idx] >= self.min_score)
             reason[idx[low]] = Refusal.LOW_SCORE
             # a repeated pattern: the aggregated costs of its copies differ by noise alone, the NCC says so
-            close = (reason[idx] == Refusal.OK) & (score[idx] - second[idx] < self.min_margin)
+            close = ~low & (score[idx] - second[idx] < self.min_margin)
             reason[idx[close]] = Refusal.AMBIGUOUS
-        return shift, score, second, ambiguity
+        return shift, score, second, ambiguity, agreement
 
     def _unrectify_right(self, rect: np.ndarray) -> np.ndarray:
         """Rectified right pixels (N, 2) -> original (distorted) right pixels (N, 2)."""
@@ -526,7 +615,8 @@ def match_points(left_gray: np.ndarray, right_gray: np.ndarray, left_uv: object,
         **options: the keyword arguments of :class:`StereoMatcher` (``window``, ``min_depth``,
             ``max_depth``, ``min_texture``, ``min_score``, ``max_ambiguity``, ``min_margin``, ``lr_tolerance``,
             ``refine_iterations``, ``support``, ``aggregation``, ``path_length``, ``penalties``,
-            ``census_blur``, ``refine_slopes``, ...).
+            ``census_blur``, ``refine_slopes``, ``refine_vertical``, ``robust``, ``switch_margin``,
+            ``lr_subpixel``, ...).
 
     Returns:
         ``(right_uv, score)``: (N, 2) float64 pixels in the original right image and (N,) float64
@@ -785,28 +875,34 @@ def _zero_mean(a: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return a - np.sum(a * weights, axis=1, keepdims=True)
 
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, with_dx: bool = False):
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, with_dx: bool = False, with_dy: bool = False):
     """Bilinear samples of ``img`` (H, W) or (H, W, C) at float coordinates of any shape (edges clamped).
 
     Returns an array of the coordinates' shape, with a trailing C axis for a multi-channel image;
-    with ``with_dx`` also the derivative of the interpolant along x.
+    with ``with_dx`` also the derivative of the interpolant along x, with ``with_dy`` (and
+    ``with_dx``) the derivatives along x and y.
     """
     h, w = img.shape[:2]
     x = np.clip(x, 0.0, w - 1.000001)
     y = np.clip(y, 0.0, h - 1.000001)
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.floor(y).astype(np.int64)
+    x0 = np.floor(x)
+    y0 = np.floor(y)
     fx = x - x0
     fy = y - y0
+    at = y0.astype(np.int64) * w + x0.astype(np.int64)  # flat index of the top-left neighbour
+    flat = img.reshape(h * w, -1) if img.ndim == 3 else img.reshape(-1)
     if img.ndim == 3:
         fx, fy = fx[..., None], fy[..., None]
-    i00 = img[y0, x0]
-    i01 = img[y0, x0 + 1]
-    i10 = img[y0 + 1, x0]
-    i11 = img[y0 + 1, x0 + 1]
+    i00 = flat[at]
+    i01 = flat[at + 1]
+    i10 = flat[at + w]
+    i11 = flat[at + w + 1]
     value = (i00 * (1 - fx) + i01 * fx) * (1 - fy) + (i10 * (1 - fx) + i11 * fx) * fy
     if with_dx:
-        return value, (i01 - i00) * (1 - fy) + (i11 - i10) * fy
+        ddx = (i01 - i00) * (1 - fy) + (i11 - i10) * fy
+        if with_dy:
+            return value, ddx, (i10 - i00) * (1 - fx) + (i11 - i01) * fx
+        return value, ddx
     return value
 
 
@@ -847,7 +943,7 @@ def _census(img: np.ndarray, rows: np.ndarray, half_w: int, half_h: int) -> np.n
 
 def _sgm_point_costs(code_src: np.ndarray, code_dst: np.ndarray, valid_dst: np.ndarray | None, cx: np.ndarray,
                      cy: np.ndarray, s0: int, s1: int, path_len: int, p1: int, p2: int, bits: int,
-                     batch: int = 48) -> np.ndarray:
+                     batch: int = 48, with_paths: bool = False):
     """Semi-global aggregated census cost at integer pixels ``(cx, cy)`` of ``src``, for shifts ``s0..s1``.
 
     The pixel's cost for shift ``s`` is the Hamming distance between its census code and that of
@@ -859,7 +955,8 @@ def _sgm_point_costs(code_src: np.ndarray, code_dst: np.ndarray, valid_dst: np.n
     image or outside ``valid_dst`` cost half the ``bits`` of the census (no evidence either way).
 
     Returns:
-        (N, s1 - s0 + 1) int32 aggregated costs, column ``j`` for shift ``s0 + j``.
+        (N, s1 - s0 + 1) int32 aggregated costs, column ``j`` for shift ``s0 + j``; with ``with_paths``
+        also (N, 8, s1 - s0 + 1) int16, each direction's ``L_r`` at the pixel.
     """
     h, w = code_src.shape
     n = cx.size
@@ -875,6 +972,7 @@ def _sgm_point_costs(code_src: np.ndarray, code_dst: np.ndarray, valid_dst: np.n
     ok_win = np.lib.stride_tricks.sliding_window_view(okp, span, axis=1)
     steps = np.arange(path_len)[::-1]  # far end of the path first
     out = np.empty((n, span), np.int32)
+    per_path = np.empty((n, 8, span), np.int16) if with_paths else None
     big = np.int16(30000)
     for b0 in range(0, n, batch):
         bx, by = cx[b0:b0 + batch], cy[b0:b0 + batch]
@@ -903,7 +1001,9 @@ def _sgm_point_costs(code_src: np.ndarray, code_dst: np.ndarray, valid_dst: np.n
             L, nb = nb, L
             mn = L.min(axis=-1, keepdims=True)
         out[b0:b0 + m] = L.sum(axis=1, dtype=np.int32)
-    return out
+        if with_paths:
+            per_path[b0:b0 + m] = L
+    return (out, per_path) if with_paths else out
 
 
 def _prepare_templates(src: np.ndarray, guide: np.ndarray, valid_src: np.ndarray | None, xy: np.ndarray, s0: int,
@@ -991,49 +1091,96 @@ def _cost_minima(S: np.ndarray, valid: np.ndarray):
     return k, np.clip(off, -0.5, 0.5), best, second, sec_k
 
 
-def _refine_affine(L: np.ndarray, R: np.ndarray, xy: np.ndarray, shift: np.ndarray, weights: np.ndarray, r: int,
-                   iterations: int, max_slope: float = 0.5):
-    """Gauss-Newton on shift and disparity slopes maximising the weighted zero-mean NCC, all points at once.
+def _refine_robust(L: np.ndarray, R: np.ndarray, guide_r: np.ndarray | None, xy: np.ndarray, shift: np.ndarray,
+                   weights: np.ndarray, r: int, iterations: int, gamma_colour: float = 12.0, slopes: bool = True,
+                   vertical: bool = True, robust: float = 3.0, max_slope: float = 0.5, max_vertical: float = 1.5,
+                   with_params: bool = False):
+    """Robust Gauss-Newton on the shift (and the disparity's slopes, a vertical offset) maximising the
+    weighted zero-mean NCC, all points at once.
 
-    As :func:`_refine`, but the right window is sampled at ``x + s + a dx + b dy`` (``dx``, ``dy`` the
-    pixel's offset in the window): a plane seen by both cameras maps a small window by such a
-    horizontal shear (the disparity of a plane is affine in the image), so a slanted surface is
-    matched without the fronto-parallel bias of a square window. ``a`` and ``b`` start at 0 and are
-    kept within ``+-max_slope`` px/px; a small damping keeps the 3x3 steps well posed on weak texture.
+    The left window ``L`` at ``xy`` is fixed; the right window is sampled (bilinear) at
+    ``(x + s + a dx + b dy, y + t)`` (``dx``, ``dy`` the pixel's offset in the window): ``s`` the shift,
+    ``a``, ``b`` the disparity's slopes (a plane maps a small window by such a horizontal shear, so a
+    slanted surface is matched without a square window's bias; within ``+-max_slope`` px/px), ``t`` a
+    vertical offset (within ``+-max_vertical``), a nuisance parameter for rows that a rectification left a
+    fraction of a pixel apart. With both windows normalised to zero weighted mean and unit weighted norm,
+    minimising their squared difference is maximising the weighted NCC; each step is Gauss-Newton with
+    the exact derivative of the normalisation and a small damping.
+
+    The weights are iteratively re-computed (IRLS): the left support ``weights`` (M, P), times, with
+    ``guide_r``, each right-window pixel's colour likeness to the right window's centre at the current
+    position (symmetric adaptive support: a foreground edge that covers part of the right window only),
+    times, with ``robust`` > 0, Tukey's biweight of the pixel's residual in units of ``robust`` robust
+    standard deviations (1.4826 x the median absolute residual of the window).
 
     Returns:
-        refined shift (M,), NCC at it (M,), converged (M,) bool (shift within 1 px of the start).
+        refined shift (M,), weighted NCC at it with the final weights (M,) in [-1, 1], converged (M,)
+        bool (finite and within 1 px of the start); with ``with_params`` also (M, 4) ``(s, a, b, t)``
+        with the slopes ``a``, ``b`` in px per px.
     """
     m = xy.shape[0]
+    chunk = 2048  # bounds the (M, P, 4) Jacobian's memory
+    if m > chunk:
+        parts = [_refine_robust(L, R, guide_r, xy[i:i + chunk], shift[i:i + chunk], weights[i:i + chunk], r,
+                                iterations, gamma_colour, slopes, vertical, robust, max_slope, max_vertical, with_params)
+                 for i in range(0, m, chunk)]
+        return tuple(np.concatenate(a) for a in zip(*parts))
     offs = np.arange(-r, r + 1, dtype=np.float64)
     dx, dy = (a.reshape(1, -1) for a in np.meshgrid(offs, offs))  # (1, P)
-    px = xy[:, 0, None] + dx
-    py = xy[:, 1, None] + dy
-    sw = np.sqrt(weights.astype(np.float64))
-    tpl = _zero_mean(_bilinear(L, px, py), weights) * sw
-    tpl /= np.linalg.norm(tpl, axis=1, keepdims=True) + 1e-12
-    p = np.zeros((m, 3))
+    px, py = xy[:, 0, None] + dx, xy[:, 1, None] + dy  # (M, P)
+    centre = (2 * r + 1) * r + r
+    base = weights.astype(np.float64)
+    tpl = _bilinear(L, px, py)  # (M, P)
+    free = [0] + ([1, 2] if slopes else []) + ([3] if vertical else [])  # of (shift, a, b, t)
+    eye = np.eye(len(free))
+    p = np.zeros((m, 4))
     p[:, 0] = shift
-    basis = (np.ones_like(dx), dx / max(r, 1), dy / max(r, 1))  # slopes scaled to the window's half side
-    damping = 1e-3
+    bx, by = dx / max(r, 1), dy / max(r, 1)  # slopes scaled to the window's half side
+
+    def position(p):
+        return px + p[:, 0, None] + p[:, 1, None] * bx + p[:, 2, None] * by, py + p[:, 3, None]
+
+    def support(qx, qy, tukey):
+        wt = base
+        if guide_r is not None:
+            g = _bilinear(guide_r, qx.astype(np.float32), qy.astype(np.float32))  # float32: weights only
+            diff = np.abs(g - g[:, centre:centre + 1])
+            wt = wt * np.exp(-(diff.mean(axis=2) if diff.ndim == 3 else diff) / gamma_colour)
+        if tukey is not None:
+            wt = wt * tukey
+        return wt / (wt.sum(axis=1, keepdims=True) + 1e-300)
+
+    tukey = None
     for _ in range(iterations):
-        qx = px + p[:, 0, None] + (p[:, 1, None] * basis[1] + p[:, 2, None] * basis[2])
-        value, grad = _bilinear(R, qx, py, with_dx=True)
-        zc = _zero_mean(value, weights) * sw
+        qx, qy = position(p)
+        wt = support(qx, qy, tukey)
+        sw = np.sqrt(wt)
+        tz = _zero_mean(tpl, wt) * sw
+        tz /= np.linalg.norm(tz, axis=1, keepdims=True) + 1e-12
+        value, gx, gy = _bilinear(R, qx, qy, with_dx=True, with_dy=True)
+        zc = _zero_mean(value, wt) * sw
         nrm = np.linalg.norm(zc, axis=1, keepdims=True) + 1e-12
         zn = zc / nrm
-        J = np.empty((m, dx.shape[1], 3))
-        for j, b in enumerate(basis):
-            g = _zero_mean(grad * b, weights) * sw
+        J = np.empty((m, dx.shape[1], len(free)))  # d zn / d parameter
+        for j, c in enumerate(free):
+            g = gy if c == 3 else gx if c == 0 else gx * (bx if c == 1 else by)  # d window / d parameter
+            g = _zero_mean(g, wt) * sw
             J[:, :, j] = g / nrm - zn * np.sum(zn * g, axis=1, keepdims=True) / nrm
-        resid = zn - tpl
+        resid = zn - tz
         H = np.einsum("mpi,mpj->mij", J, J)
-        H += damping * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(3) + 1e-12 * np.eye(3)
+        H += 1e-3 * np.trace(H, axis1=1, axis2=2)[:, None, None] * eye + 1e-12 * eye
         step = -np.linalg.solve(H, np.einsum("mpi,mp->mi", J, resid)[..., None])[..., 0]
-        p += np.clip(step, -0.5, 0.5)
-        p[:, 1:] = np.clip(p[:, 1:], -max_slope * r, max_slope * r)
-    qx = px + p[:, 0, None] + (p[:, 1, None] * basis[1] + p[:, 2, None] * basis[2])
-    zc = _zero_mean(_bilinear(R, qx, py), weights) * sw
-    ncc = np.sum(zc * tpl, axis=1) / (np.linalg.norm(zc, axis=1) + 1e-12)
-    conv = np.all(np.isfinite(p), axis=1) & (np.abs(p[:, 0] - shift) <= 1.0)
+        p[:, free] += np.clip(step, -0.5, 0.5)
+        p[:, 1:3] = np.clip(p[:, 1:3], -max_slope * r, max_slope * r)
+        p[:, 3] = np.clip(p[:, 3], -max_vertical, max_vertical)
+        if robust > 0:
+            e = resid / (sw + 1e-12)  # each pixel's residual, unweighted
+            u = e / (robust * 1.4826 * np.median(np.abs(e), axis=1, keepdims=True) + 1e-12)
+            tukey = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0) + 1e-3
+    qx, qy = position(p)
+    ncc = _weighted_ncc(tpl, _bilinear(R, qx, qy), support(qx, qy, tukey))
+    conv = np.all(np.isfinite(p), axis=1) & np.isfinite(ncc) & (np.abs(p[:, 0] - shift) <= 1.0)
+    if with_params:
+        p[:, 1:3] /= max(r, 1)
+        return p[:, 0], ncc, conv, p
     return p[:, 0], ncc, conv

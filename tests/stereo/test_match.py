@@ -51,8 +51,8 @@ def test_motorcycle_against_ground_truth(motorcycle):
     z = triangulate(uv, right_uv, rig)[:, 2]
     err = np.abs(z - z_gt) / z_gt
     matched = np.isfinite(err)
-    # measured with the defaults (grey input): matched 0.858, within 1 % 0.757, wrong > 5 % 0.031,
-    # median disparity error 0.119 px (aggregation="none": 0.751, 0.671, 0.023, 0.148 px); these points
+    # measured with the defaults (grey input): matched 0.868, within 1 % 0.788, wrong > 5 % 0.025,
+    # median disparity error 0.120 px (aggregation="none": 0.751, 0.671, 0.023, 0.148 px); these points
     # include occluded pixels, which the Middlebury benchmark leaves out
     assert matched.mean() > 0.82
     assert (err <= 0.01).mean() > 0.72
@@ -62,7 +62,7 @@ def test_motorcycle_against_ground_truth(motorcycle):
     assert np.all(np.isfinite(score[matched])) and np.all(np.abs(score[matched]) <= 1)
     assert np.all(np.isnan(score[~matched])) and np.all(np.isnan(right_uv[~matched]))
     assert np.all(np.abs(right_uv[matched, 1] - uv[matched, 1]) < 1e-9)  # rectified rig: same row
-    assert elapsed < 20.0  # 2000 points; about 3.2 s of CPU (0.7 s with aggregation="none")
+    assert elapsed < 20.0  # 2000 points; about 4 s of CPU on the shared 2-core machine (aggregation="none": 0.7 s)
 
 
 @pytest.mark.parametrize("aggregation, wrong_kept, matched_kept", [("sgm", 0.5, 0.85), ("none", 0.2, 0.65)])
@@ -71,13 +71,13 @@ def test_refusals_beat_no_refusals(motorcycle, aggregation, wrong_kept, matched_
     left, right, disp, rig = motorcycle
     uv = _textured_points(cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), disp, 800, seed=3)
     d_gt = disp[uv[:, 1].astype(int), uv[:, 0].astype(int)]
-    loose = StereoMatcher(rig, min_score=-1, max_ambiguity=1.0, lr_tolerance=1e9,
+    loose = StereoMatcher(rig, min_score=-1, max_ambiguity=1.0, lr_tolerance=1e9, lr_subpixel=np.inf,
                           aggregation=aggregation).match_detailed(left, right, uv)
     strict = StereoMatcher(rig, aggregation=aggregation).match_detailed(left, right, uv)
     wrong_loose = np.abs(loose.disparity - d_gt) > 3
     wrong_strict = np.abs(strict.disparity - d_gt) > 3
-    # measured: sgm 65 wrong of 745 without refusals, 26 of 683 with them (the aggregation alone
-    # already removes 45 % of the row search's wrong matches); none 119 of 745, 16 of 591
+    # measured: sgm 82 wrong of 784 without refusals, 18 of 679 with them (the aggregation and the
+    # refinement alone already remove 31 % of the row search's wrong matches); none 119 of 745, 16 of 591
     assert wrong_strict.sum() < wrong_kept * wrong_loose.sum()
     assert strict.matched.sum() > matched_kept * loose.matched.sum()
     assert np.all(np.isfinite(strict.ambiguity[strict.matched]))

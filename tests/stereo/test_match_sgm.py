@@ -34,7 +34,7 @@ def test_aggregation_beats_the_plain_row_search(motorcycle):
     uv = _textured_points(left, disp, 1000, seed=11)
     sgm = _scores(rig, uv, StereoMatcher(rig).match(left, right, uv)[0], disp)
     row = _scores(rig, uv, StereoMatcher(rig, aggregation="none").match(left, right, uv)[0], disp)
-    # measured: sgm 0.852 / 0.750 / 0.038, none 0.753 / 0.667 / 0.029 (matched / within 1 % / wrong > 5 %);
+    # measured: sgm 0.835 / 0.768 / 0.028, none 0.753 / 0.667 / 0.029 (matched / within 1 % / wrong > 5 %);
     # these points include occluded pixels (the Middlebury benchmark leaves them out), where more
     # matches means more wrong ones
     assert sgm[0] > row[0] + 0.06
@@ -79,7 +79,7 @@ def test_slope_refinement_on_a_slanted_plane():
         ok = np.isfinite(right_uv[:, 0])
         assert ok.mean() > 0.9
         errs[slopes] = np.abs(right_uv[ok, 0] - truth[ok, 0])
-    # measured: median 0.017 px with the slopes, 0.11 px without (a fronto-parallel plane: 0.003 px both)
+    # measured: median 0.018 px with the slopes, 0.15 px without
     assert np.median(errs[True]) < 0.05
     assert np.median(errs[True]) < 0.5 * np.median(errs[False])
 
