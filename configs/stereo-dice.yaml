@@ -1,4 +1,4 @@
-# Candidate successor of `stereo.yaml` (session 3): the same joint fit, with a tighter PixelNet mask.
+# The shipped `stereo` model since session 4 (the successor of `stereo.yaml`): the same joint fit, with a tighter PixelNet mask.
 # The pixel loss puts a 0.2 weight share on pole pixels (was 0.5) plus a soft Dice term, and the
 # PixelNet is pre-trained 1500 steps alone with a warm-up (was 300 at a constant rate): alone, that gives pixel IoU 0.40 at logit 0
 # (precision 0.49) where the old loss gave 0.27 (precision 0.28: poles leaking into walls beside them).
