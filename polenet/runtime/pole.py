@@ -220,6 +220,12 @@ def _silhouette_edges(runs: tuple[np.ndarray, np.ndarray, np.ndarray], bbox: tup
     return edges["left"], edges["right"], touches
 
 
+def _pixels(m: np.ndarray, bbox: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of a mask's pixels, found within its bounding box (image coordinates)."""
+    vs, us = np.nonzero(m[bbox[1]:bbox[3], bbox[0]:bbox[2]])
+    return vs + bbox[1], us + bbox[0]
+
+
 def describe_segment(mask: np.ndarray) -> PoleSegment2D:
     """Describe a pole segment: bbox, centroid, image axis and its two silhouette edge lines.
 
@@ -236,20 +242,27 @@ def describe_segment(mask: np.ndarray) -> PoleSegment2D:
     if mask.ndim != 2:
         raise ValueError(f"mask must be (H, W), got shape {mask.shape}")
     m = mask != 0
-    vs, us = np.nonzero(m)
-    if vs.size == 0:
+    rows_any, cols_any = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+    if rows_any.size == 0:
         raise ValueError("mask is empty")
     h, w = m.shape
-    bbox = (int(us.min()), int(vs.min()), int(us.max()) + 1, int(vs.max()) + 1)
+    bbox = (int(cols_any[0]), int(rows_any[0]), int(cols_any[-1]) + 1, int(rows_any[-1]) + 1)
+    vs, us = _pixels(m, bbox)
     centroid = np.array([us.mean(), vs.mean()], dtype=np.float64)
-    runs = _row_runs(m)
+    crop = m[bbox[1]:bbox[3], bbox[0]:bbox[2]]  # the work is on the bounding box, in image coordinates
+
+    def runs_of(max_gap: float = 0.0):
+        r, a, b = _row_runs(crop, max_gap)
+        return r + bbox[1], a + bbox[0], b + bbox[0]
+
+    runs = runs_of()
     plain = _silhouette_edges(runs, bbox, w, h)
     seg = _segment_from_edges(m, vs, us, bbox, centroid, *plain)
     # a hole inside the silhouette (a shadowed strip the per-pixel network left out) moves the longest
     # run's end; bridging gaps narrower than half the typical width fixes that, but it also joins a
     # same-coloured background piece to the pole. The edges that fit straighter come first; the other
     # hypothesis rides along for measure_pole's diameter gate.
-    bridged = _silhouette_edges(_row_runs(m, _HOLE_FRACTION * float(np.median(runs[2] - runs[1]))), bbox, w, h)
+    bridged = _silhouette_edges(runs_of(_HOLE_FRACTION * float(np.median(runs[2] - runs[1]))), bbox, w, h)
     if any(e is None for e in (*plain[:2], *bridged[:2])) or all(
             np.array_equal(a.points, b.points) for a, b in zip(plain[:2], bridged[:2])):
         return seg
@@ -340,28 +353,44 @@ def refine_edges(seg: PoleSegment2D, image: np.ndarray, min_contrast: float = 0.
     return replace(seg, **new_edges)
 
 
-def _colour_step(image: np.ndarray) -> tuple[np.ndarray, callable]:
-    """The image as (H, W, C) float32 in [0, 1] and a function giving, at rows ``v`` and pixel
-    boundaries ``c`` (between columns ``c - 1`` and ``c``), the step across it: the largest channel
-    difference between the pixels one further out on each side (``c + 1`` and ``c - 2``), so an edge
-    blurred over two or three pixels counts whole and a shading ramp counts only its slope."""
+def _colour_step(image: np.ndarray) -> callable:
+    """A function giving, at rows ``v`` and pixel boundaries ``c`` (between columns ``c - 1`` and ``c``),
+    the colour step across it: the largest channel difference between the pixels one further out on
+    each side (``c + 1`` and ``c - 2``), as a fraction of the white level, NaN off the image. An edge
+    blurred over two or three pixels counts whole, a shading ramp only its slope. Only the pixels asked
+    for are read (no full-image conversion)."""
     from polenet.imageio import as_bgr, white_level
 
-    img = image
-    if img.ndim == 2:
-        img = np.dstack([img] * 3)
+    img = image if image.ndim == 3 else np.dstack([image] * 3)
     bgr = as_bgr(img)
-    f = bgr.astype(np.float32) / np.float32(white_level(bgr))
-    w = f.shape[1]
+    scale = np.float32(1.0 / white_level(bgr))
+    w = bgr.shape[1]
 
     def step(v: np.ndarray, c: np.ndarray) -> np.ndarray:
         ok = (c - 2 >= 0) & (c + 1 < w)
         out = np.full(c.shape, np.nan, np.float32)
         vv = np.broadcast_to(v, c.shape)[ok]
-        out[ok] = np.abs(f[vv, c[ok] + 1] - f[vv, c[ok] - 2]).max(-1)
+        a = bgr[vv, c[ok] + 1].astype(np.float32)
+        b = bgr[vv, c[ok] - 2].astype(np.float32)
+        out[ok] = np.abs(a - b).max(-1) * scale
         return out
 
-    return f, step
+    return step
+
+
+def _column_medians(s: np.ndarray) -> np.ndarray:
+    """Median of each column of ``s`` over its finite entries (NaN where none): np.nanmedian, faster."""
+    srt = np.sort(s, axis=0)  # NaNs sort last
+    k = np.isfinite(s).sum(0)
+    lo = np.clip((k - 1) // 2, 0, None)
+    hi = np.clip(k // 2, 0, None)
+    cols = np.arange(s.shape[1])
+    med = 0.5 * (srt[lo, cols] + srt[hi, cols])
+    med[k == 0] = np.nan
+    return med
+
+
+_SNAP_MAX_ROWS = 160  # rows read per edge (evenly spaced over its inliers): the median needs no more
 
 
 def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ratio: float = 3.0
@@ -386,21 +415,23 @@ def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ra
     width = seg.width_px()
     if width is None or not math.isfinite(width) or width <= 1:
         return None
-    _, step = _colour_step(image)
+    step = _colour_step(image)
     d_max = int(math.ceil(1.5 * width)) + 4
     offsets = np.arange(-2, d_max + 1)
     new_edges: dict[str, EdgeLine] = {}
     for name in ("left_edge", "right_edge"):
         edge = getattr(seg, name)
         out_sign = -1 if edge.side == "left" else 1
-        v = np.unique(edge.points[:, 1]).astype(int)
-        u_line = np.array([edge.u_at(float(r)) for r in v])
-        c0 = np.round(u_line + 0.5).astype(int)  # boundary nearest to the line in each row
+        a, b, cc = edge.line
+        v_all = np.unique(edge.points[:, 1]).astype(int)
+        c0_all = np.round(-(b * v_all + cc) / a + 0.5).astype(int)  # boundary nearest the line per row
+        sub = (np.linspace(0, v_all.size - 1, _SNAP_MAX_ROWS).round().astype(int)
+               if v_all.size > _SNAP_MAX_ROWS else np.arange(v_all.size))
+        v, c0 = v_all[sub], c0_all[sub]  # the offset is chosen on at most _SNAP_MAX_ROWS rows
         c = c0[:, None] + out_sign * offsets[None, :]
         s = step(v[:, None], c)
         valid = np.isfinite(s)
-        with np.errstate(all="ignore"):
-            g = np.nanmedian(s, 0)
+        g = _column_medians(s)
         g[valid.mean(0) < 0.6] = np.nan  # offsets that leave the image in most rows
         g0 = np.nanmax(g[:5])  # offsets -2..2: the edge where the mask puts it
         if not np.isfinite(g0):
@@ -409,15 +440,16 @@ def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ra
         if far.size == 0:
             continue
         k = far[0] + int(np.nanargmax(g[far[0]:far[0] + 4]))
-        # per row: the strongest step within 2 px of the chosen offset
+        # per row (all of them): the strongest step within 2 px of the chosen offset
         band = np.clip(np.arange(k - 2, k + 3), 0, offsets.size - 1)
-        sb = np.where(np.isfinite(s[:, band]), s[:, band], -1.0)
+        s_band = step(v_all[:, None], c0_all[:, None] + out_sign * offsets[band][None, :])
+        sb = np.where(np.isfinite(s_band), s_band, -1.0)
         best = band[np.argmax(sb, 1)]
         keep = sb.max(1) >= 0.5 * g[k]
         if keep.sum() < _MIN_EDGE_POINTS:
             continue
-        cols = (c0 + out_sign * offsets[best])[keep] - 0.5
-        pts = np.stack([cols, v[keep].astype(np.float64)], 1)
+        cols = (c0_all + out_sign * offsets[best])[keep] - 0.5
+        pts = np.stack([cols, v_all[keep].astype(np.float64)], 1)
         fit = _fit_line_tls(pts, _OUTLIER_FLOOR_PX)
         if fit is None or fit[1].sum() < _MIN_EDGE_POINTS or abs(fit[0][0]) <= 0.2:
             continue
@@ -430,7 +462,7 @@ def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ra
     le, re_ = new_edges.get("left_edge", seg.left_edge), new_edges.get("right_edge", seg.right_edge)
     if seg.mask is None:
         return replace(seg, left_edge=le, right_edge=re_, alternative=None)
-    vs, us = np.nonzero(seg.mask)
+    vs, us = _pixels(seg.mask, seg.bbox)
     return _segment_from_edges(seg.mask, vs, us, seg.bbox, seg.centroid, le, re_, seg.touches_border)
 
 
