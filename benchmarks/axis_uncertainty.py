@@ -3,7 +3,7 @@
 For every target pole whose 3D axis is measured: the axis error (degrees) beside ``sqrt(trace(axis_cov))``,
 the mounting normal's sigma (``screw_sigma_mounting_deg``), the reported screw direction's error (or
 refused), the two cameras' radii and the angle between the bisecting planes. Ends with the mean of
-(error / sigma)^2 (about 1 for an honest covariance).
+(error / sigma)^2 (about 1 for an honest covariance), the median ratio and the fractions within 1 and 2 sigma.
 
     python benchmarks/axis_uncertainty.py datasets/synth-test --model stereo
 """
@@ -70,7 +70,9 @@ def main() -> None:
                   f"  radii {m.extra['radius_left_m']:.3f}/{m.extra['radius_right_m']:.3f}"
                   f"  planes {m.extra['plane_angle_deg']:.1f} deg")
     if ratios:
-        print(f"{len(ratios)} axes: mean (err/sigma)^2 = {np.mean(ratios):.2f}")
+        r = np.sqrt(np.array(ratios))
+        print(f"{len(ratios)} axes: err/sigma median {np.median(r):.2f}, within 1 sigma {np.mean(r <= 1):.2f}, "
+              f"within 2 sigma {np.mean(r <= 2):.2f}, mean (err/sigma)^2 {np.mean(ratios):.2f}")
 
 
 if __name__ == "__main__":
