@@ -31,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="ONNX file from 'polenet export', or a shipped model: stereo (default), photos, hand-tuned")
     p.add_argument("--pole-spec", default=None,
                    help="pole-spec.yaml, or a shipped spec name (japanese-concrete, mexican-concrete)")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="decision threshold on the model's pole score, in (0, 1) (default: the model's own, chosen "
+                   "on validation); higher trades recall for precision")
     p.add_argument("--verify-threshold", type=float, default=None,
                    help="in stereo pairs, also take segments scoring at least this (under the model's decision "
                    "threshold) whose 3D confirms a pole (diameter in the pole spec, both cameras' radii agree); "
@@ -76,6 +79,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--right needs --left")
     if args.json and not args.left:
         raise UsageError("--json goes with --left; for pair folders use --out-dir")
+    for flag, value in (("--threshold", args.threshold), ("--verify-threshold", args.verify_threshold)):
+        if value is not None and not 0.0 < value < 1.0:
+            raise UsageError(f"{flag} must be in (0, 1), got {value}")
     pairs = [Path(p) for p in args.pairs]
     if args.demo is not None or (not pairs and not args.left):
         from polenet.runtime.demo import write_demo_pair
@@ -86,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
 
     spec = load_spec(args.pole_spec)
     # one model load serves all pairs
-    detector = Detector.load(args.model, spec=spec, verify_threshold=args.verify_threshold)
+    detector = Detector.load(args.model, spec=spec, threshold=args.threshold,
+                             verify_threshold=args.verify_threshold)
 
     if args.left:
         left = read_image(args.left)

@@ -483,3 +483,23 @@ def test_input_error_is_one_line():
     exc = InputError("cfg.yaml", 'while parsing a flow sequence\n  in "<unicode string>", line 1\n\n   ^\n')
     assert exc.problem == 'while parsing a flow sequence in "<unicode string>", line 1 ^'
     assert str(exc) == "cfg.yaml: " + exc.problem
+
+
+@pytest.mark.parametrize("flag", ["--threshold", "--verify-threshold"])
+@pytest.mark.parametrize("value", ["0", "1.5", "-0.2"])
+def test_detect_threshold_out_of_range(tmp_path, capfd, flag, value):
+    """A decision threshold outside (0, 1): one usage line naming the flag, nothing written."""
+    rc = main(["detect", "--demo", str(tmp_path / "demo"), flag, value])
+    out, err = capfd.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and "Traceback" not in err and len(lines) == 1, err
+    assert f"{flag} must be in (0, 1)" in lines[0]
+    assert not (tmp_path / "demo").exists()
+
+
+def test_detect_threshold_is_applied(tmp_path, capfd):
+    """--threshold moves the decision: the demo pole (score about 0.97) is gone at 0.99."""
+    assert main(["detect", "--demo", str(tmp_path / "a")]) == 0
+    assert len(json.loads((tmp_path / "a" / "detections.json").read_text())["poles"]) == 1
+    assert main(["detect", "--demo", str(tmp_path / "b"), "--threshold", "0.99"]) == 0
+    assert json.loads((tmp_path / "b" / "detections.json").read_text())["poles"] == []
