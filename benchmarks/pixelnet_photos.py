@@ -5,16 +5,19 @@ How good the per-pixel front end can get on its own, without the rest of the pip
     python benchmarks/pixelnet_photos.py ../shared/data/poles-real/train ../shared/data/poles-real/valid \
         --steps 1500                      # 12 channels: IoU 0.29 at logit 2 (about 12 min, 1 thread)
 
-Class-balanced BCE (``--balance`` = the weight share of pole pixels), Adam with a one-cycle schedule,
+Class-balanced BCE (``--balance`` = the weight share of pole pixels) plus ``--dice`` x soft Dice (the
+training's ``train.module.pixel_loss``), Adam with a one-cycle schedule,
 images at ``--max-side`` (320), batch 8, one thread.
 """
 import sys, time, argparse, numpy as np, torch, torch.nn.functional as F
 from polenet.train.datamodule import PoleDataModule
 from polenet.perception.pixelnet import PixelNet
+from polenet.train.module import pixel_loss
 ap = argparse.ArgumentParser(); ap.add_argument("train"); ap.add_argument("valid")
 ap.add_argument("--max-side", type=int, default=320); ap.add_argument("--steps", type=int, default=500); ap.add_argument("--channels", type=int, default=12)
 ap.add_argument("--dil", default="1,2,4,8,16"); ap.add_argument("--lr", type=float, default=0.01); ap.add_argument("--stride", type=int, default=2)
 ap.add_argument("--balance", type=float, default=0.5, help="weight share of pole pixels")
+ap.add_argument("--dice", type=float, default=0.0, help="weight of the soft Dice term (train.module.pixel_loss)")
 a = ap.parse_args(); torch.manual_seed(0); torch.set_num_threads(1)
 dm = PoleDataModule(data=a.train, max_side=a.max_side, crop_width=None, batch_size=8, val_fraction=0.0001, seed=0); dm.setup("fit")
 vm = PoleDataModule(data=a.valid, max_side=a.max_side, crop_width=None, batch_size=8, val_fraction=0.0001, seed=0); vm.setup("fit")
@@ -25,9 +28,7 @@ step = 0; t0 = time.time()
 while step < a.steps:
     for b in dm.train_dataloader():
         logit = net(b["image"]); t, v = b["pole_mask"], b["valid"]
-        frac = t.mean().clamp_min(1e-3)
-        w = torch.where(t > 0.5, a.balance / frac, (1 - a.balance) / (1 - frac).clamp_min(1e-3)) * v
-        loss = F.binary_cross_entropy_with_logits(logit, t, weight=w)
+        loss = pixel_loss(logit, t, v, balance=a.balance, dice=a.dice, logits=True)
         opt.zero_grad(); loss.backward(); opt.step(); sched.step(); step += 1
         if step % 100 == 0: print(step, "%.4f" % float(loss), "%.0fs" % (time.time() - t0), flush=True)
         if step >= a.steps: break
@@ -41,4 +42,4 @@ with torch.no_grad():
     for thr in (0, 1, 2, 3):
         p = lg > thr; tp = (p & ts).sum().item(); fp = (p & ~ts).sum().item(); fn = (~p & ts).sum().item()
         res[thr] = "IoU %.3f P %.3f R %.3f" % (tp / max(tp + fp + fn, 1), tp / max(tp + fp, 1), tp / max(tp + fn, 1))
-print(f"ch {a.channels} dil {a.dil} stride {a.stride} steps {a.steps} bal {a.balance}: {res} ({time.time()-t0:.0f}s)")
+print(f"ch {a.channels} dil {a.dil} stride {a.stride} steps {a.steps} bal {a.balance} dice {a.dice}: {res} ({time.time()-t0:.0f}s)")
