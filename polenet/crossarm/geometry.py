@@ -678,7 +678,7 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
             if n_mount @ c > 0:
                 n_mount = -n_mount
             out.extra["screw_direction_mounting"] = n_mount
-            sigma = mounting_sigma_deg(d, pole.axis, getattr(pole, "axis_cov", None))
+            sigma = mounting_sigma_deg(d, pole.axis, pole.axis_cov)
             if sigma is not None:
                 out.extra["screw_sigma_mounting_deg"] = sigma
                 if sigma > _MAX_MOUNTING_SIGMA_DEG:

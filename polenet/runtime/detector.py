@@ -51,10 +51,7 @@ VERIFY_RADIUS_AGREEMENT = 0.10
 
 def _verified(m) -> bool:
     """A pole measurement that confirms a pole: measured, diameter in the spec, radii that agree."""
-    if m is None or not m.measured or m.diameter_ok is not True:
-        return False
-    r_l, r_r = m.extra.get("radius_left_m"), m.extra.get("radius_right_m")
-    return r_l is not None and r_r is not None and abs(r_l - r_r) <= VERIFY_RADIUS_AGREEMENT * max(r_l, r_r)
+    return m is not None and m.measured and m.diameter_ok is True and m.radii_agree(VERIFY_RADIUS_AGREEMENT)
 
 
 class Detector:

@@ -661,6 +661,12 @@ class PoleMeasurement:
     def measured(self) -> bool:
         return self.position is not None
 
+    def radii_agree(self, tolerance: float) -> bool:
+        """Whether the left and the right camera's radii (``extra``) differ by at most ``tolerance`` of
+        the larger: a round pole looks equally wide to both; ``False`` when either is missing."""
+        r_l, r_r = self.extra.get("radius_left_m"), self.extra.get("radius_right_m")
+        return r_l is not None and r_r is not None and abs(r_l - r_r) <= tolerance * max(r_l, r_r)
+
     def to_json(self) -> dict:
         """The pole's INTERFACE.md fields (without ``score``), plain JSON values, ``None`` for null."""
         def vec(x):
@@ -775,12 +781,9 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
                  for s, seg in zip(snapped, (left_seg, right_seg))]
         if sides[0] is not None and sides[0] == sides[1]:
             ms = _measure_pole(snapped[0], snapped[1], left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
-            r_l, r_r = ms.extra.get("radius_left_m"), ms.extra.get("radius_right_m")
-            agree = (r_l is not None and r_r is not None
-                     and abs(r_l - r_r) <= _SNAP_RADIUS_AGREEMENT * max(r_l, r_r))
-            if ms.measured and ms.diameter_ok is not False and agree:
+            if ms.measured and ms.diameter_ok is not False and ms.radii_agree(_SNAP_RADIUS_AGREEMENT):
                 ms.left, ms.right = left_seg, right_seg  # the 2D report stays the mask's
-                ms.extra = {**(ms.extra or {}), "edges_snapped": list(sides[0])}
+                ms.extra["edges_snapped"] = list(sides[0])
                 return ms
     m = _measure_pole(left_seg, right_seg, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
     if m.diameter_ok is not False or right_seg is None:
