@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from pathlib import Path
 
 import cv2
@@ -34,14 +35,22 @@ class PoleImages(Dataset):
         crop_width: when set, each access returns a full-height strip of this width (poles are
             vertical: a strip keeps a pole whole at a fraction of the pixels); the strip is centred on a
             labelled pole with probability ``pole_bias``, else placed at random. ``None``: whole images.
-        seed: seed of the strip positions.
+        seed: seed of the strip positions and of the augmentation.
+        augment: photometric and flip augmentation of each access (:func:`augment_image`; keys of
+            :data:`AUGMENT_DEFAULTS`, ``{}`` for all defaults); ``None``: none (validation).
     """
 
     def __init__(self, items: list, max_side: int | None = None, crop_width: int | None = None,
-                 pole_bias: float = 0.7, seed: int = 0):
+                 pole_bias: float = 0.7, seed: int = 0, augment: dict | None = None):
         self.crop_width = crop_width
         self.pole_bias = pole_bias
         self._rng = np.random.default_rng(seed)
+        if augment is not None:
+            unknown = set(augment) - set(AUGMENT_DEFAULTS)
+            if unknown:
+                raise InputError(None, f"unknown augmentation keys {sorted(unknown)} (known: {', '.join(AUGMENT_DEFAULTS)})")
+            augment = {**AUGMENT_DEFAULTS, **augment}
+        self.augment = augment
         # one entry per image: the left and the right image of a pair are both training images
         self.items = []
         for item in items:
@@ -55,9 +64,18 @@ class PoleImages(Dataset):
         return len(self.items)
 
     def __getitem__(self, idx: int) -> dict:
+        item = self._crop(self.plain(idx))
+        if self.augment is not None:
+            item = augment_image(item, self.augment, self._rng)
+        return item
+
+    def plain(self, idx: int) -> dict:
+        """The whole image ``idx`` as decoded (no strip, no augmentation)."""
         if idx not in self._cache:
             self._cache[idx] = self._load(idx)
-        item = self._cache[idx]
+        return self._cache[idx]
+
+    def _crop(self, item: dict) -> dict:
         w = item["image"].shape[-1]
         if not self.crop_width or w <= self.crop_width:
             return item
@@ -98,6 +116,65 @@ class PoleImages(Dataset):
             "instances": torch.from_numpy(instances)[None],
             "path": str(path),
         }
+
+
+#: the augmentation's ranges (``PoleDataModule(augment=...)``), each drawn uniformly per image:
+#: ``flip`` probability of a left-right mirror (a pole stays a pole); ``brightness``, ``contrast``,
+#: ``gamma``, ``white_balance`` (per channel) log-ranges of a factor (0.3: x e^[-0.3, 0.3]);
+#: ``saturation`` log-range of the chroma's scale about the grey axis; ``hue_deg`` a rotation of the
+#: chroma about the grey axis; ``noise`` the largest Gaussian noise sigma (of full scale); ``blur`` the
+#: probability of a Gaussian blur of sigma 0.5-1.2 px. Other renderers, cameras and white balances
+#: than the training set's are what the robot meets: the colour stages must not learn one renderer's
+#: exact greys.
+AUGMENT_DEFAULTS = {"flip": 0.5, "brightness": 0.35, "contrast": 0.3, "gamma": 0.3, "white_balance": 0.08,
+                    "saturation": 0.4, "hue_deg": 10.0, "noise": 0.02, "blur": 0.3}
+
+
+def _grey_axis_rotation(deg: float) -> torch.Tensor:
+    """3x3 rotation of RGB about the grey axis (1, 1, 1) by ``deg`` degrees (Rodrigues)."""
+    k = torch.ones(3, dtype=torch.float32) / math.sqrt(3.0)
+    K = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    t = math.radians(deg)
+    return torch.eye(3) + math.sin(t) * K + (1.0 - math.cos(t)) * (K @ K)
+
+
+def augment_image(item: dict, p: dict, rng: np.random.Generator) -> dict:
+    """One random photometric (and mirror) variant of a training item (see :data:`AUGMENT_DEFAULTS`).
+
+    ``image`` is (3, H, W) RGB in [0, 1]; the masks follow a mirror and are otherwise untouched. The
+    result is clipped to [0, 1] (what a sensor records).
+    """
+    img = item["image"]
+    out = dict(item)
+    if rng.random() < p["flip"]:
+        img = img.flip(-1)
+        out["pole_mask"] = item["pole_mask"].flip(-1)
+        out["instances"] = item["instances"].flip(-1)
+
+    def u(r: float) -> float:
+        return float(rng.uniform(-r, r)) if r > 0 else 0.0
+
+    gains = torch.tensor([math.exp(u(p["white_balance"])) for _ in range(3)], dtype=torch.float32)
+    img = img * (gains * math.exp(u(p["brightness"])))[:, None, None]
+    img = img.clamp(0.0, 1.0) ** math.exp(u(p["gamma"]))
+    grey = img.mean(0, keepdim=True)
+    chroma = img - grey
+    if p["hue_deg"] > 0:
+        rot = _grey_axis_rotation(u(p["hue_deg"]))
+        chroma = torch.einsum("ij,jhw->ihw", rot, chroma)
+    img = grey + chroma * math.exp(u(p["saturation"]))
+    mean = img.mean()
+    img = (img - mean) * math.exp(u(p["contrast"])) + mean
+    if p["blur"] > 0 and rng.random() < p["blur"]:
+        sigma = float(rng.uniform(0.5, 1.2))
+        arr = cv2.GaussianBlur(np.ascontiguousarray(img.permute(1, 2, 0).numpy()), (0, 0), sigma)
+        img = torch.from_numpy(np.ascontiguousarray(arr.transpose(2, 0, 1)))
+    if p["noise"] > 0:
+        sd = float(rng.uniform(0.0, p["noise"]))
+        gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
+        img = img + sd * torch.randn(img.shape, generator=gen)
+    out["image"] = img.clamp(0.0, 1.0).contiguous()
+    return out
 
 
 def _collate(batch: list[dict]) -> dict:
@@ -148,12 +225,14 @@ class PoleDataModule(L.LightningDataModule):
         batch_size: images per step.
         limit: use at most this many training images (smoke runs), ``None`` for all.
         seed: the split's seed.
+        augment: augment the training images (:data:`AUGMENT_DEFAULTS`: give the keys to change,
+            ``{}`` for the defaults); ``None`` (default): none. Validation images are never augmented.
     """
 
     def __init__(self, data: str = "", val: str | None = None, val_fraction: float = 0.2,
                  max_side: int | None = 768, crop_width: int | None = 320, batch_size: int = 4,
                  limit: int | None = None,
-                 num_workers: int = 0, seed: int = 0):
+                 num_workers: int = 0, seed: int = 0, augment: dict | None = None):
         super().__init__()
         self.save_hyperparameters()
         self.train_set: PoleImages | None = None
@@ -180,7 +259,7 @@ class PoleDataModule(L.LightningDataModule):
             raise InputError(hp.data, "the dataset has no training images")
         self.data_hash = dataset_hash(train_items)
         log.info("training on %d images, validating on %d", len(train_items), len(val_items))
-        self.train_set = PoleImages(train_items, hp.max_side, hp.crop_width, seed=hp.seed)
+        self.train_set = PoleImages(train_items, hp.max_side, hp.crop_width, seed=hp.seed, augment=hp.augment)
         self.val_set = PoleImages(val_items, hp.max_side)
 
     def train_dataloader(self) -> DataLoader:
@@ -200,7 +279,7 @@ class PoleDataModule(L.LightningDataModule):
         rng = np.random.default_rng(self.hparams.seed)
         values = []
         for i in range(len(self.train_set)):
-            item = self.train_set[i]
+            item = self.train_set.plain(i) if self.train_set.augment is not None else self.train_set[i]
             mask = item["pole_mask"][0] > 0.5
             if not mask.any():
                 continue

@@ -163,6 +163,10 @@ class PoleLitModule(L.LightningModule):
             ``majority`` (default) or ``box`` (the evaluation's rule; measured worse, see there).
         pixel_balance, pixel_dice: the pixel loss (pre-training and joint fit, :func:`pixel_loss`):
             the weight share of pole pixels in the balanced BCE, and the weight of a soft Dice term.
+        init_weights: fine-tune: a polenet checkpoint (``.ckpt``) whose network weights (bounds,
+            PixelNet, feature normaliser, MLP) start this fit, in place of ``init``, the
+            pre-training and the normaliser fit; the network's configuration must be the same. The
+            optimiser and schedule start afresh (unlike resuming, which continues a run).
     """
 
     def __init__(self, net: PolePerception | None = None, init: Init = "config", learn_bounds: bool = True,
@@ -171,7 +175,7 @@ class PoleLitModule(L.LightningModule):
                  pretrain_steps: int = 0, pretrain_lr: float = 0.01, calibrate_threshold: bool = True,
                  lr_schedule: Literal["constant", "cosine"] = "constant", segment_target: SegmentTarget = "majority",
                  pixel_balance: float = 0.5, pixel_dice: float = 0.0,
-                 pretrain_schedule: Literal["constant", "onecycle"] = "constant"):
+                 pretrain_schedule: Literal["constant", "onecycle"] = "constant", init_weights: str | None = None):
         super().__init__()
         self.save_hyperparameters(ignore=["net"])
         self.net = net if net is not None else PolePerception()
@@ -191,6 +195,13 @@ class PoleLitModule(L.LightningModule):
             return
         hp = self.hparams
         dm = self.trainer.datamodule
+        if hp.init_weights:
+            self._load_init_weights(hp.init_weights)
+            self._keep_hue_window_off_the_wrap()
+            self._set_trainable()
+            log.info("fine-tuning from %s; start bounds: %s", hp.init_weights, self.net.colour.bounds())
+            self._initialised = True
+            return
         if hp.init in ("hand-tuned", "statistical"):
             cfg = self.net.config()
             cfg["colour"].pop("hue_low"), cfg["colour"].pop("hue_high")
@@ -209,6 +220,35 @@ class PoleLitModule(L.LightningModule):
         self._fit_normaliser(dm)  # same data on every rank: identical normalisers
         log.info("start bounds: %s", self.net.colour.bounds())
         self._initialised = True
+
+    def _load_init_weights(self, path: str) -> None:
+        from polenet.errors import InputError
+
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise InputError(path, "init_weights checkpoint does not exist") from None
+        except Exception as exc:  # a corrupt or foreign file
+            raise InputError(path, f"not a loadable checkpoint: {str(exc).splitlines()[0][:200]}") from None
+        state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
+        if not isinstance(state, dict):
+            raise InputError(path, "not a polenet training checkpoint (no state_dict)")
+        net_state = {k[len("net."):]: v for k, v in state.items() if k.startswith("net.")}
+        theirs = (ckpt.get("polenet") or {}).get("net_config")
+        ours = self.net.config()
+
+        def structure(cfg: dict) -> tuple:
+            px = cfg.get("pixelnet") or {}
+            return ({k: px.get(k) for k in ("channels", "dilations", "stride")}, cfg.get("classifier"),
+                    cfg.get("segments"), cfg["edges"].get("steps"), cfg["lines"].get("n_angles"))
+
+        if isinstance(theirs, dict) and structure(theirs) != structure(ours):
+            raise InputError(path, "init_weights checkpoint's network differs from this config's "
+                                   f"({structure(theirs)} vs {structure(ours)}): fine-tuning needs the same net")
+        try:
+            self.net.load_state_dict(net_state, strict=True)
+        except RuntimeError as exc:
+            raise InputError(path, f"init_weights do not fit this network: {str(exc).splitlines()[0][:200]}") from None
 
     # The hue window runs counter-clockwise from hue_low to hue_high; its width, (high - low) mod 2π, is
     # discontinuous at 0 = 2π: a window that covers (almost) the whole circle, as the statistical fit

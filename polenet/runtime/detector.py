@@ -17,7 +17,8 @@ import numpy as np
 
 from polenet.errors import InputError
 from polenet.imageio import as_bgr, white_level
-from polenet.runtime.features import run_perception
+from polenet.runtime.features import run_perception, score_segments
+from polenet.runtime.merge import merge_collinear
 from polenet.runtime.model import OnnxModel
 from polenet.runtime.result import (Candidate, CrossarmDetection, DetectionResult, HoleDetection,
                                     PoleDetection, View2D)
@@ -68,11 +69,16 @@ class Detector:
             in 3D, the diameter inside the pole spec's range and the two cameras' radii within
             ``VERIFY_RADIUS_AGREEMENT`` of each other (a pole is round). ``None`` takes the model's
             metadata ``verify_threshold`` where it has one, else ``threshold`` (off).
+        merge: join the collinear fragments of an accepted near-vertical segment (cut by its
+            cross-arm, its shading, wires) into one segment when the model accepts the union
+            (:func:`polenet.runtime.merge.merge_collinear`).
     """
 
     def __init__(self, model: OnnxModel, rig: StereoRig | None = None, spec: PoleSpec | None = None,
-                 threshold: float | None = None, sigma_px: float = 0.25, verify_threshold: float | None = None):
+                 threshold: float | None = None, sigma_px: float = 0.25, verify_threshold: float | None = None,
+                 merge: bool = True):
         self.model = model
+        self.merge = bool(merge)
         self.rig = rig
         self.spec = spec if spec is not None else load_spec(None)
         meta = model.metadata
@@ -90,13 +96,13 @@ class Detector:
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, rig: StereoRig | None = None,
              spec: PoleSpec | str | os.PathLike | None = None, threshold: float | None = None,
-             threads: int = 2, verify_threshold: float | None = None) -> "Detector":
+             threads: int = 2, verify_threshold: float | None = None, merge: bool = True) -> "Detector":
         """Load an exported ONNX model (a file, or a shipped name: ``stereo``, ``photos``, ``hand-tuned``;
         ``None``: ``stereo``)."""
         if spec is not None and not isinstance(spec, PoleSpec):
             spec = load_spec(spec)
         return cls(OnnxModel.load(model, threads=threads), rig=rig, spec=spec, threshold=threshold,
-                   verify_threshold=verify_threshold)
+                   verify_threshold=verify_threshold, merge=merge)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -120,6 +126,10 @@ class Detector:
         result = []
         for o in outs:
             labels, stats = o["labels"], o["stats"]
+            if self.merge:
+                labels, stats, o["scores"], _ = merge_collinear(
+                    labels, stats, o["scores"], self.threshold, lambda f: score_segments(self.model, f),
+                    o.get("pole_prob"))
             if scale != 1.0:
                 labels = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
                 stats = np.array([list(cv2.boundingRect((labels == i + 1).astype(np.uint8))) +

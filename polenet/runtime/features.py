@@ -23,7 +23,7 @@ import numpy as np
 from polenet.errors import InputError
 
 __all__ = ["HU_SCALES", "N_FEATURES", "FEATURE_NAMES", "PIXEL_SCORE", "MAP_OUTPUTS", "FORMAT_MAPS", "label_top_k",
-           "hu_features", "segment_features", "run_perception"]
+           "hu_features", "segment_features", "run_perception", "score_segments"]
 
 HU_SCALES = np.array([1e-3, 1e-5, 1e-6, 1e-6, 1e-11, 1e-8, 1e-11])
 N_FEATURES = 10
@@ -183,11 +183,23 @@ def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_
         results.append(item)
         all_feats.append(feats)
     feats = np.concatenate(all_feats) if all_feats else np.zeros((0, n_features), np.float32)
-    scores = session.run(["scores"], {"image": np.zeros((1, 8, 8, 3), np.float32), "white_level": wl,
-                                      "features": feats})[0] if len(feats) else np.zeros(0, np.float32)
+    scores = score_segments(session, feats)
     start = 0
     for item in results:
         n = len(item["features"])
         item["scores"] = scores[start:start + n]
         start += n
     return results
+
+
+def score_segments(model, features: np.ndarray) -> np.ndarray:
+    """The model's classifier on segment features: ``(k, F)`` float32 -> ``(k,)`` scores.
+
+    Only the graph's MLP branch does work (the image input is a dummy 8x8 image).
+    """
+    session = getattr(model, "session", model)
+    feats = np.ascontiguousarray(features, np.float32)
+    if not len(feats):
+        return np.zeros(0, np.float32)
+    return session.run(["scores"], {"image": np.zeros((1, 8, 8, 3), np.float32),
+                                    "white_level": np.array([255.0], np.float32), "features": feats})[0]

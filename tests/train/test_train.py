@@ -135,3 +135,37 @@ def test_cosine_schedule_decays_the_learning_rate(toy, tmp_path):
     (sched,) = ck["lr_schedulers"]
     # at the end of the run both groups sit at 5 % of their base rates
     assert sched["_last_lr"] == pytest.approx([0.05 * b for b in sched["base_lrs"]], rel=1e-3)
+
+
+def test_init_weights_starts_the_fit_from_a_checkpoint(toy, tmp_path):
+    base = tmp_path / "base"
+    args = ["train", "--data", str(toy), "--config", str(REPO / "configs/joint.yaml"), *QUIET]
+    assert main(args + ["--out", str(base), "--trainer.max_epochs", "1"]) == 0
+    start = _ckpt(base / "checkpoints" / "last.ckpt")["state_dict"]
+    # nothing learns (both rates 0) and nothing is re-initialised: the weights are the checkpoint's
+    tuned = tmp_path / "tuned"
+    assert main(args + ["--out", str(tuned), "--trainer.max_epochs", "1", "--model.lr", "0", "--model.lr_bounds", "0",
+                        "--model.init_weights", str(base / "checkpoints" / "last.ckpt"),
+                        "--data.augment", "{}"]) == 0
+    end = _ckpt(tuned / "checkpoints" / "last.ckpt")["state_dict"]
+    assert start.keys() == end.keys()
+    for k in start:
+        if k != "net.decision_threshold":  # calibrated on validation at the end of each fit
+            assert torch.equal(start[k], end[k]), k
+    # a fresh fit of the same config does not start there (the test can fail)
+    fresh = tmp_path / "fresh"
+    assert main(args + ["--out", str(fresh), "--trainer.max_epochs", "1", "--model.lr", "0", "--model.lr_bounds", "0"]) == 0
+    other = _ckpt(fresh / "checkpoints" / "last.ckpt")["state_dict"]
+    assert any(not torch.equal(start[k], other[k]) for k in start if k != "net.decision_threshold")
+
+
+def test_init_weights_of_another_network_is_one_line_error(toy, tmp_path, capsys):
+    base = tmp_path / "base"
+    assert main(["train", "--data", str(toy), "--config", str(REPO / "configs/joint.yaml"), "--out", str(base),
+                 "--trainer.max_epochs", "1", *QUIET]) == 0
+    stereo = REPO / "configs/stereo-aug.yaml"  # a PixelNet front end: not joint.yaml's network
+    rc = main(["train", "--data", str(toy), "--config", str(stereo), "--out", str(tmp_path / "t"),
+               "--trainer.max_epochs", "1", "--model.init_weights", str(base / "checkpoints" / "last.ckpt"), *QUIET])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) >= 1 and "last.ckpt" in err[-1] and "fine-tuning needs the same net" in err[-1]
