@@ -8,9 +8,11 @@ cached in memory: a training set is small (the seeds trained on tens of photos).
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import math
+import os
 from pathlib import Path
 
 import cv2
@@ -195,6 +197,28 @@ def _collate(batch: list[dict]) -> dict:
     return {k: (torch.stack(v) if k != "path" else v) for k, v in out.items()}
 
 
+def pooled_dataset(paths: list[str]):
+    """One dataset of the images of several dataset folders.
+
+    Each image's ``source`` is prefixed with its folder's name, so that two synthetic sets' ``scene_0001``
+    stay two sources (the split by source keeps a source on one side).
+    """
+    from polenet.data.dataset import LabelledDataset, load_dataset
+
+    if not paths:
+        raise InputError(None, "no training data: pass --data DATASET")
+    sets = [load_dataset(p) for p in paths]
+    if len(sets) == 1:
+        return sets[0]
+    items, cats = [], []
+    for path, ds in zip(paths, sets):
+        tag = Path(path).resolve().name
+        items += [dataclasses.replace(it, source=f"{tag}/{it.source}") for it in ds]
+        cats += [c for c in ds.categories if c not in cats]
+    layouts = {ds.layout for ds in sets}
+    return LabelledDataset(sets[0].root, layouts.pop() if len(layouts) == 1 else "mixed", cats, items)
+
+
 def dataset_hash(items: list) -> str:
     """SHA-256 over the image files' names and sizes and the label content: identifies the training data."""
     h = hashlib.sha256()
@@ -214,7 +238,8 @@ class PoleDataModule(L.LightningDataModule):
     """Training and validation images from labelled datasets.
 
     Args:
-        data: the training dataset folder (COCO, YOLO or LabelMe layout).
+        data: the training dataset folder (COCO, YOLO or LabelMe layout); several folders joined by
+            ``os.pathsep`` (``polenet train --data A --data B``) are pooled (:func:`pooled_dataset`).
         val: a separate validation dataset; ``None`` splits ``data`` by source (Roboflow copies of one
             photo and both images of one stereo pair stay on the same side).
         val_fraction: share of sources held out when ``val`` is ``None``.
@@ -247,7 +272,7 @@ class PoleDataModule(L.LightningDataModule):
         hp = self.hparams
         if not hp.data:
             raise InputError(None, "no training data: pass --data DATASET")
-        dataset = load_dataset(hp.data)
+        dataset = pooled_dataset([p for p in str(hp.data).split(os.pathsep) if p])
         if hp.val:
             train_items, val_items = list(dataset), list(load_dataset(hp.val))
         else:

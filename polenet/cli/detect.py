@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", type=float, default=None,
                    help="decision threshold on the model's pole score, in (0, 1) (default: the model's own, chosen "
                    "on validation); higher trades recall for precision")
+    p.add_argument("--no-merge", action="store_true",
+                   help="do not join the collinear fragments of an accepted segment (a pole cut by its cross-arm, "
+                   "its shading or a wire) into one segment; by default they are joined when the model accepts the union")
     p.add_argument("--verify-threshold", type=float, default=None,
                    help="in stereo pairs, also take segments scoring at least this (under the model's decision "
                    "threshold) whose 3D confirms a pole (diameter in the pole spec, both cameras' radii agree); "
@@ -93,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     spec = load_spec(args.pole_spec)
     # one model load serves all pairs
     detector = Detector.load(args.model, spec=spec, threshold=args.threshold,
-                             verify_threshold=args.verify_threshold)
+                             verify_threshold=args.verify_threshold, merge=not args.no_merge)
 
     if args.left:
         left = read_image(args.left)

@@ -35,6 +35,9 @@ def register(subparsers) -> None:
     p.add_argument("--iou", choices=("box", "mask"), default="box", help="IoU of boxes (default) or of masks")
     p.add_argument("--no-axis-rule", action="store_true",
                    help="match by IoU alone, also in stereo scenes with 3D truth")
+    p.add_argument("--no-merge", action="store_true",
+                   help="do not join the collinear fragments of accepted segments (the detector's default joins "
+                   "them when the model accepts the union; see docs/perception.md)")
     p.add_argument("--bins", type=_bins, default=None, metavar="2-5,5-10,10-15",
                    help="distance bins in metres (default 2-5,5-10,10-15)")
     p.add_argument("--worst", type=int, default=12, metavar="K", help="images in each worst-case grid (default 12)")
@@ -58,10 +61,10 @@ def run(args) -> int:
     models = args.model or ["stereo"]
     command = ("polenet evaluate " + shlex.quote(args.dataset) + "".join(f" --model {shlex.quote(m)}" for m in models)
                + f" --out-dir {shlex.quote(args.out_dir)}" + (f" --limit {args.limit}" if args.limit else "")
-               + (" --iou mask" if args.iou == "mask" else "") + (" --no-axis-rule" if args.no_axis_rule else ""))
+               + (" --iou mask" if args.iou == "mask" else "") + (" --no-axis-rule" if args.no_axis_rule else "") + (" --no-merge" if args.no_merge else ""))
     report = evaluate_dataset(args.dataset, models, args.out_dir, limit=args.limit, bins=bins, iou=args.iou,
                               axis_rule=not args.no_axis_rule, worst=args.worst, progress=not args.no_progress,
-                              command=command)
+                              command=command, merge=not args.no_merge)
     print(format_summary(report))
     print(f"report: {args.out_dir}/report.md (figures and report.json beside it)")
     return 0

@@ -14,7 +14,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--trainer.max_epochs 20, --model.lr 0.02, --trainer.strategy ddp --trainer.devices 2 (see "
         "--print_config and configs/README.md).",
     )
-    p.add_argument("--data", required=True, help="training dataset folder")
+    p.add_argument("--data", required=True, action="append",
+                   help="training dataset folder; repeat to train on several (e.g. two synthetic sets, or "
+                   "synthetic scenes and photos): their images are pooled, each keeps its own sources")
     p.add_argument("--val", help="validation dataset folder (default: a split of --data by source)")
     p.add_argument("--config", help="experiment config, e.g. configs/joint.yaml")
     p.add_argument("--out", required=True, help="run folder")
@@ -26,8 +28,13 @@ def run(args: argparse.Namespace) -> int:
 
     from polenet.errors import InputError
 
-    if not Path(args.data).is_dir():
-        raise InputError(args.data, "training dataset folder does not exist")
+    import os
+
+    for d in args.data:
+        if not Path(d).is_dir():
+            raise InputError(d, "training dataset folder does not exist")
+        if os.pathsep in d:
+            raise InputError(d, f"a dataset folder name with {os.pathsep!r} cannot be given (it separates folders)")
     if args.val and not Path(args.val).is_dir():
         raise InputError(args.val, "validation dataset folder does not exist")
     if args.config and not Path(args.config).is_file():
@@ -44,11 +51,12 @@ def run(args: argparse.Namespace) -> int:
     # read the labels before Lightning starts: a bad dataset is one line here, not an error after its log
     from polenet.data.dataset import load_dataset
 
-    load_dataset(args.data)
+    for d in args.data:
+        load_dataset(d)
     if args.val:
         load_dataset(args.val)
     from polenet.train.cli import run_training
 
-    run_training(args.data, args.val, args.config, args.out, list(getattr(args, "extra", [])))
+    run_training(os.pathsep.join(args.data), args.val, args.config, args.out, list(getattr(args, "extra", [])))
     print(f"run written to {args.out} (checkpoints in {Path(args.out) / 'checkpoints'})")
     return 0

@@ -169,3 +169,23 @@ def test_init_weights_of_another_network_is_one_line_error(toy, tmp_path, capsys
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) >= 1 and "last.ckpt" in err[-1] and "fine-tuning needs the same net" in err[-1]
+
+
+def test_several_datasets_are_pooled_with_their_own_sources(toy, tmp_path):
+    import os
+
+    from polenet.data.dataset import load_dataset
+    from polenet.train.datamodule import PoleDataModule, pooled_dataset
+
+    other = make_toy_dataset(tmp_path / "other", n_pairs=4)
+    one, two = load_dataset(toy), load_dataset(other)
+    pooled = pooled_dataset([str(toy), str(other)])
+    assert len(pooled) == len(one) + len(two)
+    # the two sets' scene_0001 stay two sources
+    assert len(set(pooled.sources)) == len(set(one.sources)) + len(set(two.sources))
+    dm = PoleDataModule(data=os.pathsep.join([str(toy), str(other)]), max_side=None, crop_width=None)
+    dm.setup()
+    assert len(dm.train_set) + len(dm.val_set) == 2 * (len(one) + len(two))  # both images of each pair
+    rc = main(["train", "--data", str(toy), "--data", str(other), "--config", str(REPO / "configs/joint.yaml"),
+               "--out", str(tmp_path / "run"), "--trainer.fast_dev_run", "true", *QUIET])
+    assert rc == 0

@@ -1,0 +1,67 @@
+"""Upper bound on a model's box recall on labelled photos: is the mask or the scoring the bottleneck?
+
+For every labelled pole, the best box IoU of *any* segment of the model (whatever its score), and of the
+connected components of its thresholded per-pixel probability (``pole_prob > 0.5``), by the labelled
+pole's height. A pole that no segment box covers at IoU >= 0.5 cannot be found by any classifier.
+
+    python benchmarks/photos_box_bound.py ../shared/data/poles-real/valid --model photos [--side 640]
+"""
+from __future__ import annotations
+
+import argparse
+
+import cv2
+import numpy as np
+
+from polenet.data.dataset import load_dataset
+from polenet.evaluate.matching import box_iou_matrix
+from polenet.runtime.features import label_top_k, run_perception
+from polenet.runtime.model import OnnxModel
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--model", default="photos")
+    ap.add_argument("--side", type=int, default=None, help="working size (longest side; default: the model's max_side)")
+    args = ap.parse_args()
+    ds = load_dataset(args.dataset)
+    model = OnnxModel.load(args.model)
+    side = args.side or model.metadata.get("max_side")
+    top_k, min_area = int(model.metadata.get("top_k", 16)), int(model.metadata.get("min_area", 50))
+    rows = []
+    for item in ds:
+        gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4)
+        if not len(gt):
+            continue
+        img = cv2.imread(str(item.path))
+        h, w = img.shape[:2]
+        s = min(1.0, float(side) / max(h, w)) if side else 1.0
+        if s != 1.0:
+            img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+        o = run_perception(model, [img], 255.0, top_k, min_area, maps=("segment_mask",))[0]
+
+        def boxes(stats):
+            return np.array([[x / s, y / s, (x + bw) / s, (y + bh) / s] for x, y, bw, bh, _ in stats]).reshape(-1, 4)
+
+        seg = boxes(o["stats"])
+        best_seg = box_iou_matrix(gt, seg).max(1) if len(seg) else np.zeros(len(gt))
+        if "pole_prob" in o:
+            _, st = label_top_k((o["pole_prob"] > 0.5).astype(np.uint8), 64, 10)
+            pb = boxes(st)
+            best_prob = box_iou_matrix(gt, pb).max(1) if len(pb) else np.zeros(len(gt))
+        else:
+            best_prob = np.full(len(gt), np.nan)
+        rows += [(g[3] - g[1], a, b) for g, a, b in zip(gt, best_seg, best_prob)]
+    r = np.array(rows)
+    print(f"{args.dataset}: {len(r)} labelled poles, model {args.model}, working size {side}")
+    print("height px   n    segment box IoU>=0.5   pole_prob>0.5 component IoU>=0.5")
+    for lo, hi in [(0, 40), (40, 100), (100, 200), (200, 400), (400, 10_000)]:
+        m = (r[:, 0] >= lo) & (r[:, 0] < hi)
+        if m.any():
+            print(f"{lo:>4}-{hi:<5} {m.sum():>4}   {np.mean(r[m, 1] >= 0.5):.3f}                  {np.mean(r[m, 2] >= 0.5):.3f}")
+    print(f"all         {len(r):>4}   {np.mean(r[:, 1] >= 0.5):.3f}                  {np.mean(r[:, 2] >= 0.5):.3f}")
+
+
+if __name__ == "__main__":
+    main()
