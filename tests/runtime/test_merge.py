@@ -73,3 +73,20 @@ def test_a_single_segment_is_returned_unchanged(model):
     (labels0, stats0, scores0), (labels, stats, scores, groups), _ = _run(model, mask)
     assert np.array_equal(labels, labels0) and np.array_equal(stats, stats0) and groups == [[0]]
     assert np.allclose(scores, scores0)
+
+
+def test_detector_merge_switch_and_cli_flag(tmp_path):
+    import json
+
+    from polenet import Detector
+    from polenet.cli.main import main
+
+    assert Detector.load("stereo").merge is True
+    assert Detector.load("stereo", merge=False).merge is False
+    # the demo pole is one segment: merging or not, the same pole
+    assert main(["detect", "--demo", str(tmp_path / "a")]) == 0
+    assert main(["detect", "--demo", str(tmp_path / "b"), "--no-merge"]) == 0
+    a = json.loads(next((tmp_path / "a").glob("*.json")).read_text())
+    b = json.loads(next((tmp_path / "b").glob("*.json")).read_text())
+    assert len(a["poles"]) == len(b["poles"]) == 1
+    assert a["poles"][0]["left"]["bbox"] == b["poles"][0]["left"]["bbox"]
