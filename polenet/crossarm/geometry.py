@@ -554,36 +554,41 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
             si = (xs[:, 2] ** 2 * 0.25 / (rig.focal_px * rig.baseline)) / ru[:, 2] * np.abs(ru @ n_m)
             med = float(np.median(ci))
             good = np.abs(ci - med) <= 3.0 * np.maximum(si, 1e-4)
-            wgt = 1.0 / np.maximum(si[good], 1e-4) ** 2
-            c_st, s_st = float(np.sum(wgt * ci[good]) / wgt.sum()), float(1.0 / math.sqrt(wgt.sum()))
-            out.extra["face_offset_model_m"], out.extra["face_offset_stereo_m"] = c_model, c_st
-            # the model's normal is that of the pole's 3D axis: a wrong axis tilts the plane, and the
-            # stereo holes' offsets c_i then drift along the arm. Their slope against the position
-            # along the arm, with its standard error from the fit's own residuals (the holes' actual
-            # disparity noise, often well under the 0.25 px of the bound), tells: a slope over 3
-            # standard errors and over tan(3 degrees) (the screw direction's tolerance) rejects the model
-            tilted = False
-            if good.sum() >= 3:
-                sg = (xs[good] - xs[good].mean(0)) @ model[1]
-                sxx = float(np.sum((sg - sg.mean()) ** 2))
-                if sxx > 1e-6:
-                    beta = float(np.sum((sg - sg.mean()) * (ci[good] - ci[good].mean())) / sxx)
-                    res = ci[good] - ci[good].mean() - beta * (sg - sg.mean())
-                    dof = int(good.sum()) - 2
-                    s_res = math.sqrt(float(np.sum(res**2)) / dof) if dof > 0 else float(np.max(si[good]))
-                    s_res = max(s_res, 0.2 * float(np.min(si[good])))
-                    se_beta = s_res / math.sqrt(sxx)
-                    out.extra["face_offset_slope"] = beta
-                    out.extra["face_offset_slope_se"] = se_beta
-                    tilted = abs(beta) > 3.0 * se_beta and abs(beta) > math.tan(math.radians(3.0))
-                    axis_inconsistent = tilted
-            if not tilted and abs(c_st - c_model) <= 3.0 * math.hypot(s_st, s_model):
-                w_m, w_s = 1.0 / s_model**2, 1.0 / s_st**2
-                plane = ((w_m * c_model + w_s * c_st) / (w_m + w_s), 1.0 / math.sqrt(w_m + w_s))
+            if not good.any():
+                # two holes whose offsets disagree by more than their errors (or no finite error): the stereo
+                # offsets say nothing together; the mounting model stays
+                log.info("stereo holes disagree on the front face's offset: mounting model kept")
             else:
-                log.info("stereo holes put the front face %.3f m from the mounting model's (tilted: %s): "
-                         "model not used", c_st - c_model, tilted)
-                plane = None
+                wgt = 1.0 / np.maximum(si[good], 1e-4) ** 2
+                c_st, s_st = float(np.sum(wgt * ci[good]) / wgt.sum()), float(1.0 / math.sqrt(wgt.sum()))
+                out.extra["face_offset_model_m"], out.extra["face_offset_stereo_m"] = c_model, c_st
+                # the model's normal is that of the pole's 3D axis: a wrong axis tilts the plane, and the
+                # stereo holes' offsets c_i then drift along the arm. Their slope against the position
+                # along the arm, with its standard error from the fit's own residuals (the holes' actual
+                # disparity noise, often well under the 0.25 px of the bound), tells: a slope over 3
+                # standard errors and over tan(3 degrees) (the screw direction's tolerance) rejects the model
+                tilted = False
+                if good.sum() >= 3:
+                    sg = (xs[good] - xs[good].mean(0)) @ model[1]
+                    sxx = float(np.sum((sg - sg.mean()) ** 2))
+                    if sxx > 1e-6:
+                        beta = float(np.sum((sg - sg.mean()) * (ci[good] - ci[good].mean())) / sxx)
+                        res = ci[good] - ci[good].mean() - beta * (sg - sg.mean())
+                        dof = int(good.sum()) - 2
+                        s_res = math.sqrt(float(np.sum(res**2)) / dof) if dof > 0 else float(np.max(si[good]))
+                        s_res = max(s_res, 0.2 * float(np.min(si[good])))
+                        se_beta = s_res / math.sqrt(sxx)
+                        out.extra["face_offset_slope"] = beta
+                        out.extra["face_offset_slope_se"] = se_beta
+                        tilted = abs(beta) > 3.0 * se_beta and abs(beta) > math.tan(math.radians(3.0))
+                        axis_inconsistent = tilted
+                if not tilted and abs(c_st - c_model) <= 3.0 * math.hypot(s_st, s_model):
+                    w_m, w_s = 1.0 / s_model**2, 1.0 / s_st**2
+                    plane = ((w_m * c_model + w_s * c_st) / (w_m + w_s), 1.0 / math.sqrt(w_m + w_s))
+                else:
+                    log.info("stereo holes put the front face %.3f m from the mounting model's (tilted: %s): "
+                             "model not used", c_st - c_model, tilted)
+                    plane = None
     li, xyz_l, right_uv = [], [], []
     n_model_only = 0
     for i in range(len(left.holes)):
