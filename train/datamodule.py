@@ -270,8 +270,6 @@ class PoleDataModule(L.LightningDataModule):
         from polenet.data.dataset import load_dataset, split_by_source
 
         hp = self.hparams
-        if not hp.data:
-            raise InputError(None, "no training data: pass --data DATASET")
         dataset = pooled_dataset([p for p in str(hp.data).split(os.pathsep) if p])
         if hp.val:
             train_items, val_items = list(dataset), list(load_dataset(hp.val))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,8 +28,6 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from polenet.errors import InputError
-
-    import os
 
     for d in args.data:
         if not Path(d).is_dir():

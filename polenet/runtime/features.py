@@ -23,7 +23,7 @@ import numpy as np
 from polenet.errors import InputError
 
 __all__ = ["HU_SCALES", "N_FEATURES", "FEATURE_NAMES", "PIXEL_SCORE", "MAP_OUTPUTS", "FORMAT_MAPS", "label_top_k",
-           "hu_features", "segment_features", "run_perception", "score_segments"]
+           "hu_features", "crop_features", "segment_features", "run_perception", "score_segments"]
 
 HU_SCALES = np.array([1e-3, 1e-5, 1e-6, 1e-6, 1e-11, 1e-8, 1e-11])
 N_FEATURES = 10
@@ -68,6 +68,20 @@ def hu_features(m: dict, image_area: float) -> np.ndarray:
     return out
 
 
+def crop_features(crop: np.ndarray, image_area: float, prob_crop: np.ndarray | None = None) -> np.ndarray:
+    """The features of one segment from its bounding-box crop: ``(10,)``, or ``(11,)`` with ``prob_crop``.
+
+    Hu invariants and orientation are translation-invariant, so the crop's moments are the segment's;
+    the area feature is taken relative to ``image_area``, the whole image's pixel count.
+    """
+    inside = crop.astype(bool)
+    out = np.empty(N_FEATURES + (prob_crop is not None), np.float64)
+    out[:N_FEATURES] = hu_features(cv2.moments(inside.astype(np.uint8), binaryImage=True), image_area)
+    if prob_crop is not None:
+        out[N_FEATURES] = float(prob_crop[inside].astype(np.float64).mean())
+    return out
+
+
 def segment_features(labels: np.ndarray, k: int, stats: np.ndarray | None = None,
                      pole_prob: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Features of segments ``1..k`` of a label image.
@@ -102,12 +116,8 @@ def segment_features(labels: np.ndarray, k: int, stats: np.ndarray | None = None
                 continue
             ys, xs = np.nonzero(seg.any(1))[0], np.nonzero(seg.any(0))[0]
             x, y, bw, bh = int(xs[0]), int(ys[0]), int(xs[-1] - xs[0] + 1), int(ys[-1] - ys[0] + 1)
-        crop = (labels[y:y + bh, x:x + bw] == (i + 1)).astype(np.uint8)
-        # moments of the bounding-box crop: Hu, area and orientation are translation-invariant
-        feats[i, :N_FEATURES] = hu_features(cv2.moments(crop, binaryImage=True), float(h * w))
-        if pole_prob is not None:
-            inside = crop.astype(bool)
-            feats[i, N_FEATURES] = float(pole_prob[y:y + bh, x:x + bw][inside].astype(np.float64).mean())
+        crop = labels[y:y + bh, x:x + bw] == (i + 1)
+        feats[i] = crop_features(crop, float(h * w), None if pole_prob is None else pole_prob[y:y + bh, x:x + bw])
         valid[i] = True
     return feats.astype(np.float32), valid
 

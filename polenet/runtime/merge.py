@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from polenet.runtime.features import segment_features
+from polenet.runtime.features import crop_features
 
 __all__ = ["merge_collinear", "MERGE_DEFAULTS"]
 
@@ -145,22 +145,18 @@ def merge_collinear(labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, t
                 break
             _, c = min(cands)
             tried.add(c)
-            trial = np.where(labels == c + 1, s + 1, labels)
             x0, y0 = min(stats[s, 0], stats[c, 0]), min(stats[s, 1], stats[c, 1])
             x1 = max(stats[s, 0] + stats[s, 2], stats[c, 0] + stats[c, 2])
             y1 = max(stats[s, 1] + stats[s, 3], stats[c, 1] + stats[c, 3])
             merged_stat = np.array([x0, y0, x1 - x0, y1 - y0, stats[s, 4] + stats[c, 4]], stats.dtype)
-            sub = trial[y0:y1, x0:x1]
-            one = np.where(sub == s + 1, 1, 0).astype(np.int32)
+            box = labels[y0:y1, x0:x1]
+            union = (box == s + 1) | (box == c + 1)
             prob = None if pole_prob is None else pole_prob[y0:y1, x0:x1]
-            feats, _ = segment_features(one, 1, np.array([[0, 0, x1 - x0, y1 - y0, merged_stat[4]]]), prob)
-            # Hu invariants and orientation are translation-invariant; the area feature is relative to
-            # the whole image: recompute it for the full size
-            feats[0, 7] = np.log(max(float(merged_stat[4]), 1.0) / float(labels.size))
+            feats = crop_features(union, float(labels.size), prob)[None].astype(np.float32)
             new_score = float(np.asarray(score_fn(feats)).reshape(-1)[0])
             if new_score < threshold:
                 continue
-            labels = trial
+            box[union] = s + 1  # a view: relabels the fragment in ``labels``
             stats[s] = merged_stat
             scores[s] = new_score
             alive[c] = False
