@@ -237,14 +237,22 @@ class PoleLitModule(L.LightningModule):
         theirs = (ckpt.get("polenet") or {}).get("net_config")
         ours = self.net.config()
 
+        # what the weights are: the same network. The PixelNet's stride and the segment stage's top-K /
+        # minimum area only say how it runs (e.g. fine-tuning it for another image size) and may differ
         def structure(cfg: dict) -> tuple:
             px = cfg.get("pixelnet") or {}
-            return ({k: px.get(k) for k in ("channels", "dilations", "stride")}, cfg.get("classifier"),
-                    cfg.get("segments"), cfg["edges"].get("steps"), cfg["lines"].get("n_angles"))
+            return ({k: px.get(k) for k in ("channels", "dilations")}, cfg.get("classifier"),
+                    cfg["edges"].get("steps"), cfg["lines"].get("n_angles"))
+
+        def running(cfg: dict) -> tuple:
+            return ((cfg.get("pixelnet") or {}).get("stride"), cfg.get("segments"))
 
         if isinstance(theirs, dict) and structure(theirs) != structure(ours):
             raise InputError(path, "init_weights checkpoint's network differs from this config's "
                                    f"({structure(theirs)} vs {structure(ours)}): fine-tuning needs the same net")
+        if isinstance(theirs, dict) and running(theirs) != running(ours):
+            log.info("init_weights: the network runs differently from %s (PixelNet stride, segments %s -> %s)",
+                     path, running(theirs), running(ours))
         try:
             self.net.load_state_dict(net_state, strict=True)
         except RuntimeError as exc:

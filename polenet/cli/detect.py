@@ -28,7 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--right", help="right image (with --left)")
     p.add_argument("--calib", help="calib.yaml (default: PAIR_DIR/calib.yaml, then its parent's calib.yaml)")
     p.add_argument("--model", default=None,
-                   help="ONNX file from 'polenet export', or a shipped model: stereo (default), photos, hand-tuned")
+                   help="ONNX file from 'polenet export', or a shipped model: stereo (default), stereo-fast "
+                   "(the perception at half resolution, about 1.5x faster), photos, hand-tuned")
     p.add_argument("--pole-spec", default=None,
                    help="pole-spec.yaml, or a shipped spec name (japanese-concrete, mexican-concrete)")
     p.add_argument("--threshold", type=float, default=None,

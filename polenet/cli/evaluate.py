@@ -28,7 +28,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("dataset", help="labelled dataset folder (annotations.json, or images/ + labels/)")
     p.add_argument("--model", action="append", default=None, metavar="M",
-                   help="ONNX file, a shipped model (stereo, photos, hand-tuned) or opencv-peer (the plain-OpenCV "
+                   help="ONNX file, a shipped model (stereo, stereo-fast, photos, hand-tuned) or opencv-peer (the plain-OpenCV "
                    "seed pipeline); repeat to compare (default: stereo)")
     p.add_argument("--out-dir", default="report", help="where report.md, report.json and the plots go (default: report)")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate the first N images only")
@@ -38,6 +38,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-merge", action="store_true",
                    help="do not join the collinear fragments of accepted segments (the detector's default joins "
                    "them when the model accepts the union; see docs/perception.md)")
+    p.add_argument("--threshold", type=float, default=None, metavar="T",
+                   help="decision threshold for every polenet model instead of its own (e.g. to compare models "
+                   "at one operating point, or to choose one on a validation set); not the OpenCV peer's")
     p.add_argument("--bins", type=_bins, default=None, metavar="2-5,5-10,10-15",
                    help="distance bins in metres (default 2-5,5-10,10-15)")
     p.add_argument("--worst", type=int, default=12, metavar="K", help="images in each worst-case grid (default 12)")
@@ -52,6 +55,8 @@ def run(args) -> int:
 
     if args.limit is not None and args.limit <= 0:
         raise UsageError(f"--limit must be positive, got {args.limit}")
+    if args.threshold is not None and not 0.0 <= args.threshold <= 1.0:
+        raise UsageError(f"--threshold must be in [0, 1], got {args.threshold}")
     if args.worst < 0:
         raise UsageError(f"--worst must be >= 0, got {args.worst}")
     try:
@@ -61,10 +66,11 @@ def run(args) -> int:
     models = args.model or ["stereo"]
     command = ("polenet evaluate " + shlex.quote(args.dataset) + "".join(f" --model {shlex.quote(m)}" for m in models)
                + f" --out-dir {shlex.quote(args.out_dir)}" + (f" --limit {args.limit}" if args.limit else "")
-               + (" --iou mask" if args.iou == "mask" else "") + (" --no-axis-rule" if args.no_axis_rule else "") + (" --no-merge" if args.no_merge else ""))
+               + (" --iou mask" if args.iou == "mask" else "") + (" --no-axis-rule" if args.no_axis_rule else "") + (" --no-merge" if args.no_merge else "")
+               + (f" --threshold {args.threshold:g}" if args.threshold is not None else ""))
     report = evaluate_dataset(args.dataset, models, args.out_dir, limit=args.limit, bins=bins, iou=args.iou,
                               axis_rule=not args.no_axis_rule, worst=args.worst, progress=not args.no_progress,
-                              command=command, merge=not args.no_merge)
+                              command=command, merge=not args.no_merge, threshold=args.threshold)
     print(format_summary(report))
     print(f"report: {args.out_dir}/report.md (figures and report.json beside it)")
     return 0

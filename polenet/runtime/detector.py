@@ -46,6 +46,25 @@ class _Segments:
         return [x, y, x + w, y + h]
 
 
+def _upsample_labels(labels: np.ndarray, stats: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Labels of the perception's (smaller) size brought to the image's ``size`` = ``(w, h)`` by nearest
+    neighbour, with each segment's OpenCV stats ``[x, y, w, h, area]`` recomputed at that size. Each
+    segment is searched for only in its small box scaled up (with a pixel of margin): nearest-neighbour
+    upsampling puts no pixel of a label outside it."""
+    w, h = size
+    sh, sw = labels.shape
+    big = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+    fx, fy = w / sw, h / sh
+    out = np.zeros((len(stats), 5), np.int64)
+    for i, (x, y, bw, bh, _) in enumerate(np.asarray(stats, np.int64)):
+        x0, y0 = max(0, int(x * fx) - 1), max(0, int(y * fy) - 1)
+        x1, y1 = min(w, int(np.ceil((x + bw) * fx)) + 1), min(h, int(np.ceil((y + bh) * fy)) + 1)
+        crop = (big[y0:y1, x0:x1] == i + 1).astype(np.uint8)
+        bx, by, bw2, bh2 = cv2.boundingRect(crop)
+        out[i] = (bx + x0, by + y0, bw2, bh2, int(cv2.countNonZero(crop)))
+    return big, out
+
+
 #: a low-scoring stereo candidate is verified when its two cameras' radii agree within this fraction
 VERIFY_RADIUS_AGREEMENT = 0.10
 
@@ -131,9 +150,7 @@ class Detector:
                     labels, stats, o["scores"], self.threshold, lambda f: score_segments(self.model, f),
                     o.get("pole_prob"))
             if scale != 1.0:
-                labels = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
-                stats = np.array([list(cv2.boundingRect((labels == i + 1).astype(np.uint8))) +
-                                  [int((labels == i + 1).sum())] for i in range(len(stats))], np.int64).reshape(-1, 5)
+                labels, stats = _upsample_labels(labels, stats, (w, h))
             result.append(_Segments(labels, stats, np.asarray(o["scores"], np.float64)))
         return result
 

@@ -20,7 +20,7 @@ from polenet.runtime.features import FORMAT_MAPS, N_FEATURES
 
 log = logging.getLogger(__name__)
 
-SHIPPED_MODELS = ("stereo", "photos", "hand-tuned")
+SHIPPED_MODELS = ("stereo", "stereo-fast", "photos", "hand-tuned")
 DEFAULT_MODEL = "stereo"
 #: model formats this runtime reads (metadata key ``polenet_format``): "1", the five uint8 maps
 #: (``polenet export --maps all``); "2", ``segment_mask`` only (what ``polenet export`` writes by default)

@@ -515,46 +515,62 @@ def _solve_planes(lines: Sequence[np.ndarray], c_left: np.ndarray, c_right: np.n
             centre with normal = the line (``n . X = 0`` in that camera's frame).
         c_left, c_right: (3,) homogeneous normalised centroids of the left and right segment (orient the
             tangent planes' normals towards the segment's inside).
+
+    Returns:
+        ``position`` (3,), ``axis`` (3,), ``radius``, ``radius_left``, ``radius_right`` and
+        ``plane_angle_deg``, or ``None`` when the planes do not give an axis (see :func:`_solve_planes_many`).
     """
-    normals = []
-    for i, l in enumerate(lines):
-        n = l / np.linalg.norm(l)
-        c = c_left if i < 2 else c_right
-        normals.append(n if n @ c > 0 else -n)
-    bis_l = normals[0] - normals[1]
-    bis_r = normals[2] - normals[3]
-    if np.linalg.norm(bis_l) < 1e-12 or np.linalg.norm(bis_r) < 1e-12:
+    out, ok = _solve_planes_many(np.asarray(lines, np.float64)[None], c_left, c_right, cams)
+    if not ok[0]:
         return None
-    bis_l /= np.linalg.norm(bis_l)
-    bis_r /= np.linalg.norm(bis_r)
-    # right plane n_r . (R X + T) = 0  ->  (R^T n_r) . X = -n_r . T, in the left frame
-    nr_left = cams.R.T @ bis_r
-    dr = -float(bis_r @ cams.T)
-    direction = np.cross(bis_l, nr_left)
-    sin_angle = float(np.linalg.norm(direction))
-    if sin_angle < math.sin(math.radians(_MIN_PLANE_ANGLE_DEG)):
-        return None
-    direction /= sin_angle
-    # a point on both planes: minimum-norm solution of [bis_l; nr_left] X = [0; dr]
-    A = np.stack([bis_l, nr_left])
-    x0 = A.T @ np.linalg.solve(A @ A.T, np.array([0.0, dr]))
-    # the axis point nearest to the left centroid's ray t * c_left
-    ray = c_left / np.linalg.norm(c_left)
-    b = direction @ ray
-    denom = 1.0 - b * b
-    if denom < 1e-12:
-        return None
-    s = (b * (ray @ x0) - direction @ x0) / denom  # parameter along the axis
-    position = x0 + s * direction
-    if direction[1] > 0:
-        direction = -direction
-    # radius: distance of the position to each tangent plane (left frame for 0, 1; right frame for 2, 3)
-    p_right = cams.R @ position + cams.T
-    dists = [abs(normals[0] @ position), abs(normals[1] @ position),
-             abs(normals[2] @ p_right), abs(normals[3] @ p_right)]
-    return {"position": position, "axis": direction, "radius": float(np.mean(dists)),
-            "radius_left": float(np.mean(dists[:2])), "radius_right": float(np.mean(dists[2:])),
-            "plane_angle_deg": math.degrees(math.asin(min(1.0, sin_angle)))}
+    return {"position": out["position"][0], "axis": out["axis"][0], "radius": float(out["radius"][0]),
+            "radius_left": float(out["radius_left"][0]), "radius_right": float(out["radius_right"][0]),
+            "plane_angle_deg": float(out["plane_angle_deg"][0])}
+
+
+def _solve_planes_many(lines: np.ndarray, c_left: np.ndarray, c_right: np.ndarray, cams: _Cameras
+                       ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """:func:`_solve_planes` for ``N`` sets of four lines at once, ``lines`` ``(N, 4, 3)``: arrays of the
+    same fields with a leading ``N`` and ``ok`` ``(N,)``, False where a set gives no axis (a bisecting
+    plane undefined, the two planes within ``_MIN_PLANE_ANGLE_DEG`` of parallel, or the axis parallel
+    to the left centroid's ray); those rows hold NaN or meaningless values."""
+    n = lines / np.linalg.norm(lines, axis=-1, keepdims=True)
+    c = np.stack([c_left, c_left, c_right, c_right])  # (4, 3)
+    n = np.where((n * c).sum(-1, keepdims=True) > 0, n, -n)  # tangent-plane normals towards the inside
+    bis_l, bis_r = n[:, 0] - n[:, 1], n[:, 2] - n[:, 3]
+    nl, nr = np.linalg.norm(bis_l, axis=-1), np.linalg.norm(bis_r, axis=-1)
+    ok = (nl >= 1e-12) & (nr >= 1e-12)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bis_l = bis_l / nl[:, None]
+        bis_r = bis_r / nr[:, None]
+        # right plane n_r . (R X + T) = 0  ->  (R^T n_r) . X = -n_r . T, in the left frame
+        nr_left = bis_r @ cams.R
+        dr = -(bis_r @ cams.T)
+        direction = np.cross(bis_l, nr_left)
+        sin_angle = np.linalg.norm(direction, axis=-1)
+        ok &= sin_angle >= math.sin(math.radians(_MIN_PLANE_ANGLE_DEG))
+        direction = direction / np.where(ok, sin_angle, 1.0)[:, None]
+        # a point on both planes: minimum-norm solution of [bis_l; nr_left] X = [0; dr]
+        A = np.stack([bis_l, nr_left], 1)  # (N, 2, 3)
+        AAT = A @ A.transpose(0, 2, 1)
+        AAT[~ok] = np.eye(2)
+        rhs = np.stack([np.zeros_like(dr), dr], -1)
+        x0 = np.einsum("nij,ni->nj", A, np.linalg.solve(AAT, rhs[..., None])[..., 0])
+        # the axis point nearest to the left centroid's ray t * c_left
+        ray = c_left / np.linalg.norm(c_left)
+        b = direction @ ray
+        denom = 1.0 - b * b
+        ok &= denom >= 1e-12
+        s = (b * (x0 @ ray) - (direction * x0).sum(-1)) / np.where(ok, denom, 1.0)  # parameter along the axis
+        position = x0 + s[:, None] * direction
+        direction = np.where(direction[:, 1:2] > 0, -direction, direction)
+        # radius: distance of the position to each tangent plane (left frame for 0, 1; right frame for 2, 3)
+        p_right = position @ cams.R.T + cams.T
+        dists = np.abs(np.stack([(n[:, 0] * position).sum(-1), (n[:, 1] * position).sum(-1),
+                                 (n[:, 2] * p_right).sum(-1), (n[:, 3] * p_right).sum(-1)], -1))
+    return {"position": position, "axis": direction, "radius": dists.mean(-1),
+            "radius_left": dists[:, :2].mean(-1), "radius_right": dists[:, 2:].mean(-1),
+            "plane_angle_deg": np.degrees(np.arcsin(np.minimum(1.0, sin_angle)))}, ok
 
 
 # ---------------------------------------------------------------------------------------- pairing
@@ -702,30 +718,31 @@ def _planes_estimate(left: PoleSegment2D, right: PoleSegment2D, rig: StereoRig, 
         return None, None, "the back-projected axis planes are (nearly) parallel"
     # first-order covariance: each edge line's two end points moved by sigma_px across the line
     edges = (left.left_edge, left.right_edge, right.left_edge, right.right_edge)
-    cols, acols = [], []
+    trials, scales = [], []
     for k, ((line, ends), K) in enumerate(fits):
         delta = sigma_px / float(0.5 * (K[0, 0] + K[1, 1]))  # pixels -> normalised units
         # the axis' covariance takes each edge's own scatter about its line where that is larger than
         # sigma_px (a ragged mask edge): the direction of a 3D axis from two nearly parallel planes is
         # what that scatter moves most (docs/geometry.md)
-        scale = max(1.0, float(edges[k].rms_px) / sigma_px) if sigma_px > 0 else 1.0
+        scales.append(max(1.0, float(edges[k].rms_px) / sigma_px) if sigma_px > 0 else 1.0)
         for e in range(2):
-            col = []
             for sgn in (1.0, -1.0):
                 moved = ends.copy()
                 moved[e] = moved[e] + sgn * delta * line[:2]
-                trial = list(lines)
+                trial = np.array(lines)
                 trial[k] = _line_through(moved[0], moved[1])
-                r = _solve_planes(trial, c_l, c_r, cams)
-                col.append(r)
-            if col[0] is None or col[1] is None:
-                return est, None, ""
-            cols.append((col[0]["position"] - col[1]["position"]) / 2.0)
-            da = col[0]["axis"] * np.sign(col[0]["axis"] @ est["axis"]) - col[1]["axis"] * np.sign(
-                col[1]["axis"] @ est["axis"])
-            acols.append(scale * da / 2.0)
-    J = np.stack(cols, 1)  # (3, 8): position change per sigma of each end point
-    Ja = np.stack(acols, 1)
+                trials.append(trial)
+    # the 16 moved solutions at once: (edge k, end e, sign) in row k * 4 + e * 2 + (0: +, 1: -)
+    moved_est, ok = _solve_planes_many(np.stack(trials), c_l, c_r, cams)
+    if not ok.all():
+        return est, None, ""
+    pos = moved_est["position"].reshape(8, 2, 3)
+    ax = moved_est["axis"].reshape(8, 2, 3)
+    ax = ax * np.sign(ax @ est["axis"])[..., None]
+    cols = ((pos[:, 0] - pos[:, 1]) / 2.0).T
+    acols = (np.repeat(scales, 2)[:, None] * (ax[:, 0] - ax[:, 1]) / 2.0).T
+    J = cols  # (3, 8): position change per sigma of each end point
+    Ja = acols
     est["axis_cov"] = Ja @ Ja.T
     return est, J @ J.T, ""
 

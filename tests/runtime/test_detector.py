@@ -219,3 +219,21 @@ def test_stereo_verification_admits_a_low_scoring_pole(demo):
     assert len(poles) == 1 and poles[0].score < 0.999 and poles[0].diameter is not None
     # a single photo has no 3D to verify with: the decision threshold alone
     assert not verifying.detect(left).poles
+
+
+@pytest.mark.parametrize("small, size", [((247, 384), (768, 494)), ((213, 320), (640, 427)), ((100, 157), (500, 333))])
+def test_upsampled_label_stats_equal_a_full_search(small, size):
+    """The perception's labels brought to full size: each segment's stats, found in its scaled-up small
+    box, equal OpenCV's over the whole upsampled image (integer and non-integer scales)."""
+    from polenet.runtime.detector import _upsample_labels
+    from polenet.runtime.features import label_top_k
+
+    rng = np.random.default_rng(3)
+    mask = (cv2.GaussianBlur(rng.random(small).astype(np.float32), (0, 0), 3) > 0.5).astype(np.uint8)
+    labels, stats = label_top_k(mask, 16, 5)
+    assert len(stats) >= 3
+    big, big_stats = _upsample_labels(labels, stats, size)
+    assert big.shape == (size[1], size[0])
+    for i in range(len(stats)):
+        m = (big == i + 1).astype(np.uint8)
+        assert list(big_stats[i]) == list(cv2.boundingRect(m)) + [int(m.sum())]

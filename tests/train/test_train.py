@@ -159,6 +159,28 @@ def test_init_weights_starts_the_fit_from_a_checkpoint(toy, tmp_path):
     assert any(not torch.equal(start[k], other[k]) for k in start if k != "net.decision_threshold")
 
 
+def test_init_weights_may_run_the_same_network_differently(toy, tmp_path):
+    """Fine-tuning for another image size: the same weights with another minimum segment area (how
+    the network runs, not what it is) start from the checkpoint; the run's config keeps its own."""
+    base = tmp_path / "base"
+    args = ["train", "--data", str(toy), *QUIET, "--trainer.max_epochs", "1"]
+    assert main(args + ["--config", str(REPO / "configs/joint.yaml"), "--out", str(base)]) == 0
+    cfg = tmp_path / "small.yaml"
+    text = (REPO / "configs/joint.yaml").read_text()
+    assert "steps: 2}\n" in text
+    cfg.write_text(text.replace("steps: 2}\n", "steps: 2}\n        segments: {top_k: 16, min_area: 12}\n", 1))
+    tuned = tmp_path / "tuned"
+    assert main(args + ["--config", str(cfg), "--out", str(tuned), "--model.lr", "0", "--model.lr_bounds", "0",
+                        "--model.init_weights", str(base / "checkpoints" / "last.ckpt")]) == 0
+    start = _ckpt(base / "checkpoints" / "last.ckpt")
+    end = _ckpt(tuned / "checkpoints" / "last.ckpt")
+    for k in start["state_dict"]:
+        if k != "net.decision_threshold":
+            assert torch.equal(start["state_dict"][k], end["state_dict"][k]), k
+    assert start["polenet"]["net_config"]["segments"]["min_area"] == 50
+    assert end["polenet"]["net_config"]["segments"]["min_area"] == 12
+
+
 def test_init_weights_of_another_network_is_one_line_error(toy, tmp_path, capsys):
     base = tmp_path / "base"
     assert main(["train", "--data", str(toy), "--config", str(REPO / "configs/joint.yaml"), "--out", str(base),
