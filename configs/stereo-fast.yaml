@@ -1,33 +1,36 @@
-# Speed candidate (session 4): stereo-dice.yaml with the PixelNet at stride 4 (a quarter of its
-# convolution cost: the PixelNet is ~41 of the stereo graph's ~55 ms per 768x494 pair). See configs/README.md.
+# The shipped `stereo-fast` model (session 6): the shipped `stereo` network (runs/stereo4) with its colour, edge and
+# segment stages at half resolution (max_side 384: a quarter of the pixels) and its PixelNet at stride 1
+# there, so that the PixelNet sees what it saw before (stride 2 on the full image is the same 2x2 average).
+# Starts from stereo4's weights (model.init_weights, on the command line, see configs/README.md), no
+# pre-training, a fresh cosine schedule over 4 epochs, no augmentation (comparable with the shipped model).
+# min_area 12 at half size is the shipped 50 at full size; a pixel-loss balance of 0.35 (stereo: 0.2)
+# weighs pole pixels more (fuller silhouettes; chosen on synth-val against 0.2, see configs/README.md).
 model:
   net:
     class_path: polenet.perception.model.PolePerception
     init_args:
       config:
         edges: {edge_low: 0.06, edge_high: 0.12, steps: 2}
-        pixelnet: {channels: 12, dilations: [1, 2, 4, 8, 16], stride: 4}
+        pixelnet: {channels: 12, dilations: [1, 2, 4, 8, 16], stride: 1}
+        segments: {top_k: 16, min_area: 12}
         classifier: {hidden: 10, pixel_score: true}
   init: statistical
   learn_bounds: true
   learn_classifier: true
-  lr: 0.02
-  lr_bounds: 0.005
+  lr: 0.01
+  lr_bounds: 0.003
   pixel_weight: 1.0
-  pixel_balance: 0.2
+  pixel_balance: 0.35
   pixel_dice: 1.0
   pos_weight: 2.0
   threshold: 0.5
-  pretrain_steps: 1500
-  pretrain_lr: 0.01
-  # warm-up then decay: at a constant 0.01 this loss killed the PixelNet's ReLUs in the first steps
-  pretrain_schedule: onecycle
+  pretrain_steps: 0
   lr_schedule: cosine
 data:
-  max_side: 768
+  max_side: 384
   crop_width: 320
   batch_size: 4
   val_fraction: 0.2
   seed: 0
 trainer:
-  max_epochs: 10
+  max_epochs: 4

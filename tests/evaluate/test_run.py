@@ -110,11 +110,30 @@ def test_limit_and_bins(stereo_dataset, tmp_path):
 @pytest.mark.parametrize("argv, needle", [
     (["--limit", "0"], "--limit must be positive"),
     (["--bins", "5-2"], "low < high"),
+    (["--threshold", "1.5"], "--threshold must be in [0, 1]"),
 ])
 def test_usage_errors(stereo_dataset, tmp_path, capsys, argv, needle):
     rc = main(["evaluate", str(stereo_dataset), "--model", "opencv-peer", "--out-dir", str(tmp_path), *argv])
     assert rc == 2
     assert needle in capsys.readouterr().err
+
+
+def test_threshold_overrides_the_models_own(stereo_dataset, tmp_path):
+    """--threshold replaces each polenet model's decision threshold: recorded in the report, and at 1.0
+    nothing is accepted where the model's own threshold finds both poles (the peer keeps its rule)."""
+    out = tmp_path / "own"
+    assert main(["evaluate", str(stereo_dataset), "--model", "stereo", "--out-dir", str(out), "--no-progress"]) == 0
+    own = json.loads((out / "report.json").read_text())["models"][0]
+    out = tmp_path / "strict"
+    assert main(["evaluate", str(stereo_dataset), "--model", "stereo", "--model", "opencv-peer", "--out-dir", str(out),
+                 "--no-progress", "--threshold", "1.0"]) == 0
+    doc = json.loads((out / "report.json").read_text())
+    strict, peer = doc["models"]
+    assert own["detection"]["tp"] >= 1 and own["model_info"]["threshold"] < 1.0
+    assert strict["model_info"]["threshold"] == 1.0
+    assert strict["detection"]["tp"] == 0 and strict["detection"]["fn"] == strict["labelled_poles"]
+    assert peer["detection"]["tp"] == 2
+    assert "--threshold 1" in doc["command"]
 
 
 def test_missing_dataset_is_one_line_error(tmp_path, capsys):
