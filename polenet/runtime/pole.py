@@ -317,10 +317,23 @@ def refine_edges(seg: PoleSegment2D, image: np.ndarray, min_contrast: float = 0.
     Returns:
         a new :class:`PoleSegment2D` with refined ``left_edge``/``right_edge`` (the rest unchanged).
     """
-    from polenet.imageio import to_gray_float
+    from polenet.imageio import as_bgr, white_level
 
-    gray = to_gray_float(image) if image.ndim == 3 else to_gray_float(np.dstack([image] * 3))
-    h, w = gray.shape
+    bgr = as_bgr(image)
+    h, w = bgr.shape[:2]
+    edges = [e for e in (seg.left_edge, seg.right_edge) if e is not None]
+    if not edges:
+        return seg
+    # grey levels of the edges' neighbourhood only (every window below lies within 7 px of an edge
+    # point): cvtColor is per pixel, so the crop's values are the whole image's, at a fraction of the cost
+    allp = np.concatenate([e.points for e in edges])
+    x0 = max(0, int(np.floor(allp[:, 0].min())) - 8)
+    x1 = min(w, int(np.ceil(allp[:, 0].max())) + 9)
+    y0 = max(0, int(allp[:, 1].min()))
+    y1 = min(h, int(allp[:, 1].max()) + 1)
+    gray = np.zeros((h, w), np.float32)  # a view of the crop at its place: indices stay the image's
+    gray[y0:y1, x0:x1] = (cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32)
+                          / np.float32(white_level(bgr)))
     new_edges: dict[str, EdgeLine | None] = {}
     for name in ("left_edge", "right_edge"):
         edge = getattr(seg, name)
@@ -366,13 +379,15 @@ def _colour_step(image: np.ndarray) -> callable:
     scale = np.float32(1.0 / white_level(bgr))
     w = bgr.shape[1]
 
+    flat = bgr.reshape(-1, 3)  # one flat gather per side is several times faster than 2D fancy indexing
+
     def step(v: np.ndarray, c: np.ndarray) -> np.ndarray:
         ok = (c - 2 >= 0) & (c + 1 < w)
         out = np.full(c.shape, np.nan, np.float32)
-        vv = np.broadcast_to(v, c.shape)[ok]
-        a = bgr[vv, c[ok] + 1].astype(np.float32)
-        b = bgr[vv, c[ok] - 2].astype(np.float32)
-        out[ok] = np.abs(a - b).max(-1) * scale
+        at = np.broadcast_to(v, c.shape)[ok] * w + c[ok]
+        a = flat[at + 1].astype(np.int32)
+        b = flat[at - 2].astype(np.int32)
+        out[ok] = np.abs(a - b).max(-1) * scale  # integer steps, scaled: the same float32 values
         return out
 
     return step
