@@ -331,7 +331,7 @@ def refine_edges(seg: PoleSegment2D, image: np.ndarray, min_contrast: float = 0.
     x1 = min(w, int(np.ceil(allp[:, 0].max())) + 9)
     y0 = max(0, int(allp[:, 1].min()))
     y1 = min(h, int(allp[:, 1].max()) + 1)
-    gray = np.zeros((h, w), np.float32)  # a view of the crop at its place: indices stay the image's
+    gray = np.zeros((h, w), np.float32)  # the crop written at its place (image indices); never read outside it
     gray[y0:y1, x0:x1] = (cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32)
                           / np.float32(white_level(bgr)))
     new_edges: dict[str, EdgeLine | None] = {}
