@@ -29,6 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--bit-depth", type=int, choices=(8, 16), default=8,
                    help="8-bit PNG, or 16-bit PNG holding 10-bit raw values")
     s.add_argument("--spec", default=None, help="pole spec: mexican-concrete, japanese-concrete or a YAML file")
+    s.add_argument("--distance", default=None, metavar="LO-HI",
+                   help="horizontal distance camera -> pole base in metres (default 2-15; e.g. 2-5, the robot's "
+                   "working range, for a close-range test set)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=_synth)
 
@@ -63,11 +66,22 @@ def _synth(args) -> int:
         w, h = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise UsageError(f"--size must be WxH, got {args.size!r}") from None
+    options = None
+    if args.distance is not None:
+        from polenet.data.synth.scene import SceneOptions
+
+        try:
+            lo, hi = (float(v) for v in args.distance.split("-"))
+        except ValueError:
+            raise UsageError(f"--distance must be LO-HI in metres, got {args.distance!r}") from None
+        if not 0.5 <= lo < hi <= 100.0:
+            raise UsageError(f"--distance must satisfy 0.5 <= LO < HI <= 100, got {args.distance!r}")
+        options = SceneOptions(distance_m=(lo, hi))
     rig = StereoRig.load(args.calib) if args.calib else None
     spec = load_spec(args.spec)
     r = generate_dataset(args.out, args.count, seed=args.seed, rig=rig, spec=spec, workers=args.workers,
-                         bit_depth=args.bit_depth, vary_rig=args.vary_rig and rig is None, image_size=(w, h),
-                         progress=not args.no_progress)
+                         bit_depth=args.bit_depth, options=options, vary_rig=args.vary_rig and rig is None,
+                         image_size=(w, h), progress=not args.no_progress)
     print(f"{args.out}: {r['pairs']} pairs in {r['seconds']:.1f} s with {args.workers} workers "
           f"({r['seconds_per_pair']:.2f} s, {r['cpu_seconds_per_pair']:.2f} CPU s per pair in a worker)")
     return 0

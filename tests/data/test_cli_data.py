@@ -99,3 +99,28 @@ def test_synth_with_given_calib_and_16_bit(tmp_path):
     np.testing.assert_allclose(written.D1, rig.D1)
     img = cv2.imread(str(out / "scene_0001" / "right.png"), cv2.IMREAD_UNCHANGED)
     assert img.dtype.name == "uint16" and img.shape == (128, 192, 3) and img.max() <= 1023
+
+
+def test_synth_distance_range(tmp_path):
+    """--distance LO-HI: every target pole's base lies at that horizontal distance from the camera."""
+    out = tmp_path / "close"
+    assert main(["data", "synth", str(out), "--count", "3", "--seed", "5", "--size", "256x160", "--workers", "1",
+                 "--distance", "2-3", "--no-progress"]) == 0
+    found = 0
+    for truth_file in sorted(out.glob("scene_*/truth.json")):
+        truth = json.loads(truth_file.read_text())
+        for pole in truth["poles"]:
+            if pole.get("target"):
+                # the base is on the ground, the camera height_m above it: |base|^2 = horizontal^2 + height^2
+                r2 = sum(v * v for v in pole["base"])
+                horizontal = max(0.0, r2 - truth["camera"]["height_m"] ** 2) ** 0.5
+                assert 1.9 <= horizontal <= 3.1, (truth_file, horizontal)
+                found += 1
+    assert found >= 1
+
+
+@pytest.mark.parametrize("value", ["5-2", "two-five", "0-3"])
+def test_synth_bad_distance_is_one_line_error(tmp_path, capsys, value):
+    assert main(["data", "synth", str(tmp_path / "o"), "--count", "1", "--distance", value, "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--distance" in err[0]
