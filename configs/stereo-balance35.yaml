@@ -1,7 +1,8 @@
-# Candidate (session 6), not shipped: the shipped `stereo` network (runs/stereo4) fine-tuned 4 epochs at
-# full size with a pixel-loss balance of 0.35 (stereo: 0.2), as configs/stereo-fast.yaml does at half
-# size. Starts from stereo4's weights (model.init_weights, on the command line, see configs/README.md),
-# no pre-training, a fresh cosine schedule, no augmentation. Better on synth-val, not on the test sets.
+# The shipped `stereo` model (session 6) when run on synth-train2 pooled with a close-range set (see
+# configs/README.md): the session-4 `stereo` network (runs/stereo4) fine-tuned 4 epochs at full size
+# with a pixel-loss balance of 0.35 (was 0.2), as configs/stereo-fast.yaml does at half size. Starts
+# from stereo4's weights (model.init_weights, on the command line), no pre-training, a fresh cosine
+# schedule, no augmentation. On synth-train2 alone it was a candidate (better on synth-val only).
 model:
   net:
     class_path: polenet.perception.model.PolePerception
