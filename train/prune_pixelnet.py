@@ -30,25 +30,24 @@ log = logging.getLogger(__name__)
 @torch.no_grad()
 def channel_importance(pixelnet, images: list[torch.Tensor]) -> list[torch.Tensor]:
     """Importance of each hidden channel of each 3x3 layer (list of ``(C,)``, one per hidden layer)."""
-    from polenet.perception.pixelnet import pixel_features
-
     convs = [m for m in pixelnet.body if isinstance(m, torch.nn.Conv2d)]
+    relus = [m for m in pixelnet.body if isinstance(m, torch.nn.ReLU)]
     sums = [torch.zeros(c.out_channels, dtype=torch.float64) for c in convs[:-1]]
-    n = 0
-    for image in images:
-        x = pixel_features(image)
-        if pixelnet.stride > 1:
-            s = pixelnet.stride - 1
-            x = torch.nn.functional.avg_pool2d(torch.nn.functional.pad(x, (0, s, 0, s), mode="replicate"),
-                                               pixelnet.stride, pixelnet.stride)
-        k = 0
-        for m in pixelnet.body:
-            x = m(x)
-            if isinstance(m, torch.nn.ReLU):
-                sums[k] += x.mean(dim=(0, 2, 3)).double()
-                k += 1
-        n += 1
-    return [(s / max(n, 1)) * nxt.weight.abs().sum(dim=(0, 2, 3)).double() for s, nxt in zip(sums, convs[1:])]
+
+    def hook(k):
+        def record(_module, _inputs, output):
+            sums[k] += output.mean(dim=(0, 2, 3)).double()
+        return record
+
+    handles = [r.register_forward_hook(hook(k)) for k, r in enumerate(relus)]
+    try:
+        for image in images:  # the network's own forward: its features, stride and layers as it runs
+            pixelnet(image)
+    finally:
+        for h in handles:
+            h.remove()
+    n = max(len(images), 1)
+    return [(s / n) * nxt.weight.abs().sum(dim=(0, 2, 3)).double() for s, nxt in zip(sums, convs[1:])]
 
 
 def prune_pixelnet(checkpoint: str, data: str, channels: int, out: str, images: int = 24, seed: int = 0) -> dict:

@@ -331,9 +331,12 @@ def refine_edges(seg: PoleSegment2D, image: np.ndarray, min_contrast: float = 0.
     x1 = min(w, int(np.ceil(allp[:, 0].max())) + 9)
     y0 = max(0, int(allp[:, 1].min()))
     y1 = min(h, int(allp[:, 1].max()) + 1)
-    gray = np.zeros((h, w), np.float32)  # the crop written at its place (image indices); never read outside it
-    gray[y0:y1, x0:x1] = (cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32)
-                          / np.float32(white_level(bgr)))
+    crop = cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32) / np.float32(white_level(bgr))
+
+    def gray(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Grey levels at image rows / columns (inside the crop)."""
+        return crop[rows - y0, cols - x0]
+
     new_edges: dict[str, EdgeLine | None] = {}
     for name in ("left_edge", "right_edge"):
         edge = getattr(seg, name)
@@ -350,11 +353,11 @@ def refine_edges(seg: PoleSegment2D, image: np.ndarray, min_contrast: float = 0.
         ok = (np.minimum(ins.min(1), out.min(1)) >= 0) & (np.maximum(ins.max(1), out.max(1)) < w)
         ok &= (win.min(1) >= 0) & (win.max(1) < w)
         vv = v[ok]
-        lin = np.median(gray[vv[:, None], ins[ok]], 1)
-        lout = np.median(gray[vv[:, None], out[ok]], 1)
+        lin = np.median(gray(vv[:, None], ins[ok]), 1)
+        lout = np.median(gray(vv[:, None], out[ok]), 1)
         contrast = lin - lout
         good = np.abs(contrast) >= min_contrast
-        cov = np.clip((gray[vv[:, None], win[ok]] - lout[:, None]) / np.where(good, contrast, 1.0)[:, None], 0, 1)
+        cov = np.clip((gray(vv[:, None], win[ok]) - lout[:, None]) / np.where(good, contrast, 1.0)[:, None], 0, 1)
         u_new = (b[ok] - 3.5) + (np.sum(1 - cov, 1) if sign > 0 else np.sum(cov, 1))
         idx = np.flatnonzero(ok)[good]
         pts[idx, 0] = u_new[good]
