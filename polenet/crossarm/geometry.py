@@ -287,6 +287,44 @@ def _robust_hole_line(pts: np.ndarray, pole_axis: np.ndarray | None, tol_m: floa
     return refit if refit.sum() >= best.sum() else best
 
 
+def _offset_slope(sg: np.ndarray, ci: np.ndarray, si: np.ndarray) -> tuple[float, float] | None:
+    """Slope of the holes' face offsets ``ci`` against their position ``sg`` along the arm, and its standard error.
+
+    Weighted (``1 / si^2``) least squares, refitted twice without the holes whose residual exceeds
+    3 x max(their stereo error, 1.4826 x the residuals' MAD) (a mismatched hole). The standard error comes
+    from the inliers' residuals (at least 0.2 x the smallest ``si``). ``None`` below 3 holes, or with
+    their spread along the arm under 1 mm.
+    """
+    si = np.maximum(np.asarray(si, np.float64), 1e-4)
+    if len(ci) < 3 or float(np.ptp(sg)) < 1e-3:
+        return None
+    inl = np.ones(len(ci), bool)
+    beta = c0 = 0.0
+    for _ in range(3):
+        if inl.sum() < 3 or float(np.ptp(sg[inl])) < 1e-3:
+            return None
+        w = 1.0 / si[inl] ** 2
+        A = np.stack([np.ones(int(inl.sum())), sg[inl]], 1)
+        c0, beta = np.linalg.lstsq(A * np.sqrt(w)[:, None], ci[inl] * np.sqrt(w), rcond=None)[0]
+        r = ci - c0 - beta * sg
+        mad = 1.4826 * float(np.median(np.abs(r[inl] - np.median(r[inl]))))
+        new = np.abs(r) <= 3.0 * np.maximum(si, mad)
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    if inl.sum() < 3:
+        return None
+    x = sg[inl]
+    sxx = float(np.sum((x - x.mean()) ** 2))
+    if sxx <= 1e-6:
+        return None
+    res = (ci - c0 - beta * sg)[inl]
+    dof = int(inl.sum()) - 2
+    s_res = math.sqrt(float(np.sum(res ** 2)) / dof) if dof > 0 else float(np.max(si[inl]))
+    s_res = max(s_res, 0.2 * float(np.min(si[inl])))
+    return float(beta), s_res / math.sqrt(sxx)
+
+
 def _closest_point_on_line(p: np.ndarray, d: np.ndarray, q: np.ndarray, e: np.ndarray) -> np.ndarray | None:
     """Point of line (p, d) closest to line (q, e)."""
     b = d @ e
@@ -552,9 +590,29 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
             ru = rays[idx] / np.linalg.norm(rays[idx], axis=1, keepdims=True)
             ci = xs @ n_m
             si = (xs[:, 2] ** 2 * 0.25 / (rig.focal_px * rig.baseline)) / ru[:, 2] * np.abs(ru @ n_m)
+            # the model's normal is that of the pole's 3D axis: a wrong axis tilts the plane (and turns the
+            # arm's axis with it), and the stereo holes' offsets c_i then drift along the arm. Their slope
+            # against the position along the arm, fitted robustly over all matched holes (a median offset
+            # would keep only the one or two holes nearest the median of a drifting row), with its
+            # standard error from the fit's own residuals (the holes' actual disparity noise, often well
+            # under the 0.25 px of the bound), tells: a slope over 3 standard errors and over tan(3
+            # degrees) (the screw direction's tolerance) rejects the model
+            tilted = False
+            sg = (xs - xs.mean(0)) @ model[1]
+            fit = _offset_slope(sg, ci, si)
+            if fit is not None:
+                beta, se_beta = fit
+                out.extra["face_offset_slope"] = beta
+                out.extra["face_offset_slope_se"] = se_beta
+                tilted = abs(beta) > 3.0 * se_beta and abs(beta) > math.tan(math.radians(3.0))
+                axis_inconsistent = tilted
             med = float(np.median(ci))
             good = np.abs(ci - med) <= 3.0 * np.maximum(si, 1e-4)
-            if not good.any():
+            if tilted:
+                log.info("stereo holes drift %.3f m per m from the mounting model's face: pole axis off, "
+                         "model not used", beta)
+                plane = None
+            elif not good.any():
                 # two holes whose offsets disagree by more than their errors (or no finite error): the stereo
                 # offsets say nothing together; the mounting model stays
                 log.info("stereo holes disagree on the front face's offset: mounting model kept")
@@ -562,32 +620,12 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
                 wgt = 1.0 / np.maximum(si[good], 1e-4) ** 2
                 c_st, s_st = float(np.sum(wgt * ci[good]) / wgt.sum()), float(1.0 / math.sqrt(wgt.sum()))
                 out.extra["face_offset_model_m"], out.extra["face_offset_stereo_m"] = c_model, c_st
-                # the model's normal is that of the pole's 3D axis: a wrong axis tilts the plane, and the
-                # stereo holes' offsets c_i then drift along the arm. Their slope against the position
-                # along the arm, with its standard error from the fit's own residuals (the holes' actual
-                # disparity noise, often well under the 0.25 px of the bound), tells: a slope over 3
-                # standard errors and over tan(3 degrees) (the screw direction's tolerance) rejects the model
-                tilted = False
-                if good.sum() >= 3:
-                    sg = (xs[good] - xs[good].mean(0)) @ model[1]
-                    sxx = float(np.sum((sg - sg.mean()) ** 2))
-                    if sxx > 1e-6:
-                        beta = float(np.sum((sg - sg.mean()) * (ci[good] - ci[good].mean())) / sxx)
-                        res = ci[good] - ci[good].mean() - beta * (sg - sg.mean())
-                        dof = int(good.sum()) - 2
-                        s_res = math.sqrt(float(np.sum(res**2)) / dof) if dof > 0 else float(np.max(si[good]))
-                        s_res = max(s_res, 0.2 * float(np.min(si[good])))
-                        se_beta = s_res / math.sqrt(sxx)
-                        out.extra["face_offset_slope"] = beta
-                        out.extra["face_offset_slope_se"] = se_beta
-                        tilted = abs(beta) > 3.0 * se_beta and abs(beta) > math.tan(math.radians(3.0))
-                        axis_inconsistent = tilted
-                if not tilted and abs(c_st - c_model) <= 3.0 * math.hypot(s_st, s_model):
+                if abs(c_st - c_model) <= 3.0 * math.hypot(s_st, s_model):
                     w_m, w_s = 1.0 / s_model**2, 1.0 / s_st**2
                     plane = ((w_m * c_model + w_s * c_st) / (w_m + w_s), 1.0 / math.sqrt(w_m + w_s))
                 else:
-                    log.info("stereo holes put the front face %.3f m from the mounting model's (tilted: %s): "
-                             "model not used", c_st - c_model, tilted)
+                    log.info("stereo holes put the front face %.3f m from the mounting model's: model not used",
+                             c_st - c_model)
                     plane = None
     li, xyz_l, right_uv = [], [], []
     n_model_only = 0
@@ -673,8 +711,25 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
     n_mount = None
     if axis_inconsistent:
         # the holes show the face tilted against the pole's measured axis: the mounting normal, made
-        # from that axis, would be off by as much; no screw direction rather than a wrong one
-        out.extra["screw_direction_reason"] = "pole axis inconsistent with the holes"
+        # from that axis, would be off by as much. The pole's axis is then taken from its left image
+        # axis and the arm's 3D axis (the arm is bolted across the pole), and the normal from that;
+        # no screw direction rather than a wrong one where that is degenerate or uncertain
+        span = float(np.ptp((pts - c) @ d))
+        d_sigma = max(rms, 0.001) * math.sqrt(12.0 / max(len(pts), 2)) / max(span, 1e-3)
+        alt = pole_axis_from_arm(left_seg, d, rig, d_sigma, c)
+        if alt is None:
+            out.extra["screw_direction_reason"] = "pole axis inconsistent with the holes"
+        else:
+            u_arm, u_cov, n_arm, n_sigma = alt
+            out.extra["pole_axis_from_arm"] = u_arm
+            out.extra["pole_axis_from_arm_cov"] = u_cov
+            out.extra["screw_sigma_mounting_deg"] = n_sigma
+            if n_sigma > _MAX_MOUNTING_SIGMA_DEG or abs(n_arm @ view) < _MIN_FACE_VIEW_COS:
+                out.extra["screw_direction_reason"] = (
+                    f"pole axis inconsistent with the holes; from the arm: sigma {n_sigma:.1f} deg")
+            else:
+                n_mount = n_arm
+                out.extra["screw_direction_mounting"] = n_mount
     elif pole is not None and pole.axis is not None:
         # the mounting: the front face contains the arm's axis and is parallel to the pole's axis
         n_mount = np.cross(d, pole.axis)
@@ -697,6 +752,70 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
     out.screw_direction = _fuse_normals(stereo_normal, stereo_sigma, n_mount, d,
                                         out.extra.get("screw_sigma_mounting_deg"))
     return out
+
+
+def pole_axis_from_arm(seg: PoleSegment2D, arm_axis: np.ndarray, rig: StereoRig, arm_sigma_rad: float,
+                       arm_point: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+    """The pole's 3D axis from its left image axis and its cross-arm's 3D axis, and the face normal.
+
+    The pole's axis ``u`` lies in the plane through the left camera centre and the pole's image axis
+    (normal ``m``) and is perpendicular to the arm's axis ``d`` (the arm is bolted across the pole), so
+    ``u = m x d`` (normalised, pointing up) and the front face's normal is ``d x u`` (towards the
+    cameras). Where the two stereo views' planes are nearly parallel (a pole seen from above or below
+    at a distance) their intersection's depth tilt is uncertain by degrees, the arm's axis (measured
+    along the holes' row, whose disparity changes along it) is not.
+
+    Errors, propagated numerically: the image axis' angle (half a pixel at either end of the
+    segment's length) and ``arm_sigma_rad`` about each of the two directions perpendicular to ``d``.
+
+    Returns:
+        ``(u (3,), cov_u (3, 3), normal (3,), normal_sigma_deg)`` (the sigma of the normal's rotation about
+        ``d``), or ``None`` when ``m`` and ``d`` are within 3 degrees of parallel.
+    """
+    d0 = np.asarray(arm_axis, np.float64) / np.linalg.norm(arm_axis)
+    x0, y0, x1, y1 = seg.bbox
+    length = max(float(np.hypot(x1 - x0, y1 - y0)), 1.0)
+    theta_sigma = math.sqrt(0.5) / length
+
+    def solve(theta: float, d: np.ndarray):
+        c, s_ = math.cos(theta), math.sin(theta)
+        a = seg.axis_direction
+        a2 = np.array([c * a[0] - s_ * a[1], s_ * a[0] + c * a[1]])
+        r = _left_rays(np.stack([seg.axis_point, seg.axis_point + 50.0 * a2]), rig)
+        m = np.cross(r[0], r[1])
+        m /= np.linalg.norm(m)
+        u = np.cross(m, d)
+        nu = float(np.linalg.norm(u))
+        if nu < 0.05:
+            return None
+        u /= nu
+        if u[1] > 0:
+            u = -u
+        n = np.cross(d, u)
+        n /= np.linalg.norm(n)
+        if n @ arm_point > 0:
+            n = -n
+        return u, n
+
+    base = solve(0.0, d0)
+    if base is None:
+        return None
+    u0, n0 = base
+    # two directions perpendicular to the arm's axis, to turn it by its error
+    e1 = np.cross(d0, n0)
+    e2 = n0
+    eps = 1e-5
+    cov = np.zeros((3, 3))
+    var_n = 0.0
+    for theta, dd, sig in ((eps, d0, theta_sigma), (0.0, d0 + eps * e1, arm_sigma_rad), (0.0, d0 + eps * e2, arm_sigma_rad)):
+        r = solve(theta, dd / np.linalg.norm(dd))
+        if r is None:
+            return None
+        ju = (r[0] - u0) / eps
+        cov += sig ** 2 * np.outer(ju, ju)
+        dn = math.atan2(float(np.cross(n0, r[1]) @ d0), float(n0 @ r[1])) / eps
+        var_n += (sig * dn) ** 2
+    return u0, cov, n0, math.degrees(math.sqrt(var_n))
 
 
 def mounting_sigma_deg(arm_axis: np.ndarray, pole_axis: np.ndarray, pole_axis_cov: np.ndarray | None

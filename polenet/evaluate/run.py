@@ -89,14 +89,20 @@ def truth_axis_2d(pole: dict, rig) -> ProjectedAxis | None:
 
 
 def truth_pole_distance(pole: dict, axis_2d: ProjectedAxis | None = None,
-                        box: Sequence[float] | None = None) -> float | None:
+                        box: Sequence[float] | None = None, rig=None) -> float | None:
     """The depth (Z, metres) a labelled pole is binned by.
 
-    The Z of the true axis at the middle row of the labelled box (the visible part of the pole), when
-    the projected axis and the box are given; else its ``target`` point when that is a 3D point; else
-    the middle of its axis.
+    The Z of the true axis at the middle row of the labelled box (the visible part of the pole): with the
+    rig, the axis point in front of the camera whose (undistorted) image row is that row, solved in 3D, so
+    a pole whose base lies behind the camera (a camera looking down from a bucket) is binned by what is
+    seen; without the rig, by interpolation along the projected axis. Else its ``target`` point when that
+    is a 3D point; else the middle of its axis's part in front of the camera.
     """
     base, top = _vec(pole.get("base")), _vec(pole.get("top"))
+    if base is not None and top is not None and box is not None and rig is not None:
+        z = _axis_depth_at_row(base, top, box, rig)
+        if z is not None:
+            return z
     if base is not None and top is not None and axis_2d is not None and box is not None:
         dv = axis_2d.p1[1] - axis_2d.p0[1]
         if abs(dv) > 1e-6:
@@ -107,7 +113,23 @@ def truth_pole_distance(pole: dict, axis_2d: ProjectedAxis | None = None,
         return float(t[2])
     if base is None or top is None:
         return None
-    return float(0.5 * (base[2] + top[2]))
+    zs = [float(z) for z in (base[2], top[2]) if z > 0.05]
+    return float(np.mean(zs)) if zs else None
+
+
+def _axis_depth_at_row(base: np.ndarray, top: np.ndarray, box: Sequence[float], rig) -> float | None:
+    """Z of the axis point ``base + t (top - base)`` (t in [0, 1], Z > 0) seen at the box's middle row."""
+    mid = np.array([[[0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])]]], dtype=np.float64)
+    yn = float(cv2.undistortPoints(mid, rig.K1, rig.D1).reshape(2)[1])
+    d = top - base
+    a = d[1] - yn * d[2]  # Y(t) - yn Z(t) = 0, linear in t
+    if abs(a) < 1e-12:
+        return None
+    t = (yn * base[2] - base[1]) / a
+    if not -1e-9 <= t <= 1.0 + 1e-9:
+        return None
+    z = float(base[2] + t * d[2])
+    return z if z > 0.05 else None
 
 
 def match_truth_poles(gt_boxes: np.ndarray, truth_poles: Sequence[dict], rig) -> list[int]:
@@ -377,7 +399,7 @@ def evaluate_image(detector, item, rig, truth: dict | None, iou: str = "box", ax
             gt_truth[j] = by_instance[inst.instance]
     axes = [truth_axis_2d(truth_poles[t], rig) if (t >= 0 and rig is not None) else None for t in gt_truth]
     gt_axes = axes if (axis_rule and rig is not None and truth_poles) else None
-    gt_distance = [truth_pole_distance(truth_poles[t], axes[j], gt_boxes[j]) if t >= 0 else None
+    gt_distance = [truth_pole_distance(truth_poles[t], axes[j], gt_boxes[j], rig) if t >= 0 else None
                    for j, t in enumerate(gt_truth)]
     light = ((truth or {}).get("light") or {}).get("condition")
     rec = ImageEval(name=item.pair or Path(item.path).name, path=str(item.path),

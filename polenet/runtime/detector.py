@@ -172,7 +172,7 @@ class Detector:
                 is not the images'.
         """
         from polenet.crossarm import measure_crossarm
-        from polenet.runtime.pole import describe_segment, measure_pole, pair_segments
+        from polenet.runtime.pole import describe_segment, inclination_deg, measure_pole, pair_segments
 
         t0 = time.perf_counter()
         left = as_bgr(left, left_path)
@@ -254,6 +254,14 @@ class Detector:
                 arm = None
             if arm is None:
                 continue
+            if "pole_axis_from_arm" in arm.extra and poles[k].axis is not None:
+                # the holes showed the pole's stereo axis off (its depth tilt: the two views' planes
+                # nearly parallel); the axis from the left image axis and the arm's 3D axis replaces it
+                log.info("pole %d: axis from its cross-arm (stereo axis inconsistent with the holes)", k)
+                poles[k].axis = np.asarray(arm.extra["pole_axis_from_arm"], np.float64)
+                poles[k].inclination_deg = inclination_deg(poles[k].axis)
+                poles[k].extra["axis_cov"] = arm.extra["pole_axis_from_arm_cov"]
+                poles[k].extra["axis_source"] = "crossarm"
             crossarms.append(CrossarmDetection(
                 pole=k,
                 left_bbox=list(arm.left.bbox),

@@ -201,3 +201,52 @@ def test_arm_angle_range_at_the_arms_height_is_narrow(rig):
     uv_high = project(np.array([[0.0, -3.0, 10.0]]), rig)[0][0]
     lo2, hi2 = arm_angle_range_at(pole, rig.K1, rig.D1, np.eye(3), np.zeros(3), rig.image_size, uv_high, margin_deg=5.0)
     assert hi2 - lo2 > 15.0
+
+
+# --------------------------------------------------- a pole axis whose depth tilt is off: the arm corrects it
+def test_wrong_pole_axis_is_caught_by_the_holes_and_replaced_from_the_arm(tv, rig):
+    """The pole's stereo axis tipped 15 degrees towards the camera (what nearly parallel planes of the two
+    views give a pole seen from above): the mounting model would tilt the face and turn the arm by as
+    much. The stereo holes' offsets drift along the arm, the model is refused, the holes stay where the
+    stereo puts them, and the pole's axis comes from its left image axis and the arm's 3D axis.
+
+    (The 4 m scene: at 2.5 m the arm is level with the camera, the mounting model is not built, and
+    nothing checks the axis against the holes; see docs/geometry.md.)"""
+    from polenet.runtime.pole import inclination_deg
+
+    kw = ARM_SCENES[1]
+    pole3d = tv.standard_pole(kw["distance"], kw["lateral"], kw["lean"], top_y=-0.9)
+    arm_scene = tv.render(rig, pole3d, tv.arm_on_pole(pole3d, pole3d.length - 0.35, kw["yaw"]), ss=2, seed=11)
+    spec = PoleSpec()
+    left, right = describe_segment(arm_scene.left_pole), describe_segment(arm_scene.right_pole)
+    pole = measure_pole(left, right, arm_scene.left_bgr, arm_scene.right_bgr, rig, spec)
+    good = measure_crossarm(arm_scene.left_bgr, arm_scene.right_bgr, rig, left, right, pole, spec)
+    assert "pole_axis_from_arm" not in good.extra            # a consistent axis is kept
+    tipped = cv2.Rodrigues(np.array([math.radians(15.0), 0.0, 0.0]))[0] @ pole.axis
+    pole.axis = tipped / np.linalg.norm(tipped)
+    out = measure_crossarm(arm_scene.left_bgr, arm_scene.right_bgr, rig, left, right, pole, spec)
+    assert abs(out.extra["face_offset_slope"]) > 3 * out.extra["face_offset_slope_se"]
+    arm = arm_scene.arm
+    errs = [min(np.linalg.norm(h["position"] - q) for q in arm.holes) for h in out.holes]
+    assert len(out.holes) >= 3 and max(errs) < 0.03, errs
+    assert _angle_deg(out.axis, arm.axis) < 1.5
+    u = out.extra["pole_axis_from_arm"]
+    assert _angle_deg(u, arm_scene.pole.axis) < 2.0
+    assert u[1] < 0 and abs(u @ out.axis) < 1e-9              # up, and across the arm
+    assert abs(inclination_deg(u) - inclination_deg(pole.axis)) > 5.0
+    assert np.all(np.linalg.eigvalsh(out.extra["pole_axis_from_arm_cov"]) > -1e-12)
+    n = out.screw_direction
+    assert n is not None and _angle_deg(n, arm.normal) < 3.0 and n @ arm.center < 0
+    assert out.extra["screw_sigma_mounting_deg"] < 3.0
+
+
+def test_offset_slope_is_robust_to_a_mismatched_hole():
+    from polenet.crossarm.geometry import _offset_slope
+
+    sg = np.linspace(-0.7, 0.7, 7)
+    ci = -4.0 + 0.3 * sg + np.array([1, -1, 1, -1, 1, -1, 1]) * 1e-3
+    ci[2] += 0.4                                                # one hole paired one pitch off
+    beta, se = _offset_slope(sg, ci, np.full(7, 0.01))
+    assert beta == pytest.approx(0.3, abs=0.01) and 0 < se < 0.01
+    assert _offset_slope(sg[:2], ci[:2], np.full(2, 0.01)) is None
+    assert _offset_slope(np.zeros(5), ci[:5], np.full(5, 0.01)) is None

@@ -206,3 +206,24 @@ def test_prediction_records_tie_poles_to_candidates():
     assert recs[2]["bbox"] == [0.0, 0.0, 3.0, 3.0]
     # without candidates the poles are the records
     assert [r["pole"] for r in R.prediction_records(poles_json, [], None)] == [0, 1]
+
+
+def test_truth_distance_of_a_pole_seen_from_above(rig):
+    """A bucket camera looking down a slanted pole whose base lies behind it: binned by the part in view.
+
+    The axis runs from (0, 8, -4) (behind the camera) to (0, -0.5, 4); the box's middle row, v = 128 (the
+    principal row, y = 0), sees the axis where Y = 0: t = 8 / 8.5, Z = -4 + 8 t = 3.53 m.
+    """
+    pole = {"base": [0.0, 8.0, -4.0], "top": [0.0, -0.5, 4.0], "target": True}
+    box = [180.0, 0.0, 204.0, 256.0]
+    assert R.truth_axis_2d(pole, rig) is None  # the projected axis does not exist
+    assert R.truth_pole_distance(pole, None, box, rig) == pytest.approx(-4.0 + 8.0 * 8.0 / 8.5)
+    # without the rig: the mean Z of the axis's ends in front of the camera, never a negative depth
+    assert R.truth_pole_distance(pole, None, box) == pytest.approx(4.0)
+    # an upright pole: the same Z from the 3D solve as from the projected axis
+    upright = {"base": [0.0, 1.0, 4.0], "top": [0.0, -3.0, 6.0]}
+    ax = R.truth_axis_2d(upright, rig)
+    z3 = R.truth_pole_distance(upright, ax, [150.0, 40.0, 230.0, 200.0], rig)
+    assert 4.0 < z3 < 6.0
+    # row 120 is y_n = -0.02: Y(t) = 1 - 4t = -0.02 (4 + 2t) -> t = 1.08 / 3.96
+    assert z3 == pytest.approx(4.0 + 2.0 * 1.08 / 3.96)
