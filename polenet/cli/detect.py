@@ -42,6 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="in stereo pairs, also take segments scoring at least this (under the model's decision "
                    "threshold) whose 3D confirms a pole (diameter in the pole spec, both cameras' radii agree); "
                    "default: the model's stored value, if any, else off")
+    p.add_argument("--partner-threshold", type=float, default=None,
+                   help="in stereo pairs, right-image segments scoring at least this are the candidate partners "
+                   "that give a left pole its 3D (a right segment is never a pole on its own); default: 0.6 x the "
+                   "decision threshold")
     p.add_argument("--out-dir", help="write OUT_DIR/<pair folder name>.json instead of PAIR_DIR/detections.json")
     p.add_argument("--json", help="with --left: write the result here (default: stdout)")
     p.add_argument("--overlay", action="store_true",
@@ -83,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--right needs --left")
     if args.json and not args.left:
         raise UsageError("--json goes with --left; for pair folders use --out-dir")
-    for flag, value in (("--threshold", args.threshold), ("--verify-threshold", args.verify_threshold)):
+    for flag, value in (("--threshold", args.threshold), ("--verify-threshold", args.verify_threshold),
+                        ("--partner-threshold", args.partner_threshold)):
         if value is not None and not 0.0 < value < 1.0:
             raise UsageError(f"{flag} must be in (0, 1), got {value}")
     pairs = [Path(p) for p in args.pairs]
@@ -97,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
     spec = load_spec(args.pole_spec)
     # one model load serves all pairs
     detector = Detector.load(args.model, spec=spec, threshold=args.threshold,
-                             verify_threshold=args.verify_threshold, merge=not args.no_merge)
+                             verify_threshold=args.verify_threshold, merge=not args.no_merge,
+                             partner_threshold=args.partner_threshold)
 
     if args.left:
         left = read_image(args.left)

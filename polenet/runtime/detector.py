@@ -67,6 +67,7 @@ def _upsample_labels(labels: np.ndarray, stats: np.ndarray, size: tuple[int, int
 
 #: a low-scoring stereo candidate is verified when its two cameras' radii agree within this fraction
 VERIFY_RADIUS_AGREEMENT = 0.10
+PARTNER_FRACTION = 0.6   # right partners down to this fraction of the threshold (see Detector)
 
 
 def _verified(m) -> bool:
@@ -91,11 +92,15 @@ class Detector:
         merge: join the collinear fragments of an accepted near-vertical segment (cut by its
             cross-arm, its shading, wires) into one segment when the model accepts the union
             (:func:`polenet.runtime.merge.merge_collinear`).
+        partner_threshold: in a stereo pair, right segments scoring at least this are the candidate
+            partners of the left poles (a right segment is never a pole by itself: it gives the left
+            pole its 3D). A partner under the left threshold whose 3D fails the pole spec's diameter
+            gate is not used: the left pole is kept, in 2D. ``None``: ``PARTNER_FRACTION`` x ``threshold``.
     """
 
     def __init__(self, model: OnnxModel, rig: StereoRig | None = None, spec: PoleSpec | None = None,
                  threshold: float | None = None, sigma_px: float = 0.25, verify_threshold: float | None = None,
-                 merge: bool = True):
+                 merge: bool = True, partner_threshold: float | None = None):
         self.model = model
         self.merge = bool(merge)
         self.rig = rig
@@ -104,6 +109,8 @@ class Detector:
         self.threshold = float(threshold if threshold is not None else meta.get("decision_threshold", 0.5))
         vt = verify_threshold if verify_threshold is not None else meta.get("verify_threshold")
         self.verify_threshold = min(self.threshold, float(vt)) if isinstance(vt, (int, float)) else self.threshold
+        self.partner_threshold = min(self.verify_threshold, float(
+            partner_threshold if partner_threshold is not None else PARTNER_FRACTION * self.threshold))
         self.top_k = int(meta.get("top_k", 16))
         self.min_area = int(meta.get("min_area", 50))
         # the model was trained on images no larger than this (longest side); the perception runs at
@@ -115,13 +122,14 @@ class Detector:
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, rig: StereoRig | None = None,
              spec: PoleSpec | str | os.PathLike | None = None, threshold: float | None = None,
-             threads: int = 2, verify_threshold: float | None = None, merge: bool = True) -> "Detector":
+             threads: int = 2, verify_threshold: float | None = None, merge: bool = True,
+             partner_threshold: float | None = None) -> "Detector":
         """Load an exported ONNX model (a file, or a shipped name: ``stereo``, ``photos``, ``hand-tuned``;
         ``None``: ``stereo``)."""
         if spec is not None and not isinstance(spec, PoleSpec):
             spec = load_spec(spec)
         return cls(OnnxModel.load(model, threads=threads), rig=rig, spec=spec, threshold=threshold,
-                   verify_threshold=verify_threshold, merge=merge)
+                   verify_threshold=verify_threshold, merge=merge, partner_threshold=partner_threshold)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -203,7 +211,7 @@ class Detector:
             return sorted(idx, key=lambda i: -seg.scores[i])
 
         left_idx = poles_of(seg_l, low)
-        right_idx = poles_of(seg_r, low) if seg_r is not None else []
+        right_idx = poles_of(seg_r, self.partner_threshold) if seg_r is not None else []
         left_desc = [describe_segment(seg_l.mask(i)) for i in left_idx]
         right_desc = [describe_segment(seg_r.mask(j)) for j in right_idx] if seg_r is not None else []
         pairing = (pair_segments(left_desc, right_desc, rig) if rig is not None and right_desc
@@ -218,6 +226,13 @@ class Detector:
             if seg_l.scores[i] < self.threshold and rd is None:
                 continue  # a low-scoring candidate needs its stereo verification: no right segment
             m = measure_pole(ld, rd, left, right, rig, self.spec, self.sigma_px) if stereo else None
+            if (m is not None and m.diameter_ok is False and rd is not None and seg_l.scores[i] >= self.threshold
+                    and seg_r.scores[right_idx[j]] < low):
+                # a weak partner that gives no pole's diameter is more likely the wrong segment than the
+                # confident left pole a wrong one: kept, without the partner's 3D
+                log.info("segment %s: partner %s (score %.2f) fails the diameter gate: kept in 2D",
+                         seg_l.bbox(i), seg_r.bbox(right_idx[j]), seg_r.scores[right_idx[j]])
+                rd, m = None, measure_pole(ld, None, left, right, rig, self.spec, self.sigma_px)
             if seg_l.scores[i] < self.threshold and not _verified(m):
                 log.info("segment %s: score %.2f under %.2f and not verified in 3D: not a pole",
                          seg_l.bbox(i), seg_l.scores[i], self.threshold)

@@ -485,7 +485,7 @@ def test_input_error_is_one_line():
     assert str(exc) == "cfg.yaml: " + exc.problem
 
 
-@pytest.mark.parametrize("flag", ["--threshold", "--verify-threshold"])
+@pytest.mark.parametrize("flag", ["--threshold", "--verify-threshold", "--partner-threshold"])
 @pytest.mark.parametrize("value", ["0", "1.5", "-0.2"])
 def test_detect_threshold_out_of_range(tmp_path, capfd, flag, value):
     """A decision threshold outside (0, 1): one usage line naming the flag, nothing written."""
