@@ -56,6 +56,7 @@ _MAX_MOUNTING_SIGMA_DEG = 10.0  # the pole axis's uncertainty turned into the mo
 _MAX_STEREO_SIGMA_FUSE_DEG = 1.0  # a stereo face plane less certain than this is not fused
 _MAX_MODEL_YAW_SIGMA_DEG = 1.0  # the mounting model's arm yaw must be at least this certain (1 sigma)
 _MODEL_SIGMA_M = 0.005     # the mounting model's own error (arm depth, a bolt's seat), 1 sigma
+_HOLE_CENTROID_PX = 0.3       # a hole's centroid noise, px, times its diameter in px (0.06 px at 5 px, 0.2 at 1.5)
 _MATCH_WINDOW_PX = 9.0       # NCC window side assumed for the face points' error correlation (match_points' default is now 11)
 
 
@@ -627,6 +628,7 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
                     log.info("stereo holes put the front face %.3f m from the mounting model's: model not used",
                              c_st - c_model)
                     plane = None
+    model_used = plane is not None
     li, xyz_l, right_uv = [], [], []
     n_model_only = 0
     for i in range(len(left.holes)):
@@ -709,27 +711,32 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
                     out.extra["screw_direction_stereo"] = normal
                     out.extra["screw_sigma_stereo_deg"] = math.degrees(sigma)
     n_mount = None
+    # The pole's axis from the arm (see pole_axis_from_arm): where the holes are the stereo ones alone (the
+    # mounting model refused or not built) and at least 3 of them make the arm's line, that line is a
+    # measurement independent of the pole's stereo axis (with the model's face it is not: the model puts the
+    # holes on a face made from that axis)
+    n_stereo = sum(1 for hh in out.holes if hh.get("right") is not None)
+    alt = None
+    if pole is not None and pole.axis is not None and (axis_inconsistent or (not model_used and n_stereo >= 3)):
+        # the arm line's angular error: each hole's depth error, the larger of the line's rms and what a
+        # hole's centroid noise gives (a 3-hole line at 12 m can fit within millimetres by chance): a
+        # centroid to _HOLE_CENTROID_PX / (hole diameter in pixels) px in each image, so Z^2 sqrt(2) that
+        # / (f B) in depth; over the holes' spread
+        span = float(np.ptp((pts - c) @ d))
+        zc_arm = float(c[2])
+        hole_px = max(rig.focal_px * arm_spec.hole_diameter_m / max(zc_arm, 1e-3), 1.0)
+        sz = zc_arm ** 2 * math.sqrt(2.0) * (_HOLE_CENTROID_PX / hole_px) / (rig.focal_px * rig.baseline)
+        d_sigma = max(rms, sz, 0.001) * math.sqrt(12.0 / max(len(pts), 2)) / max(span, 1e-3)
+        alt = pole_axis_from_arm(left_seg, d, rig, d_sigma, c)
+        if alt is not None and (alt[3] > _MAX_MOUNTING_SIGMA_DEG or abs(alt[2] @ view) < _MIN_FACE_VIEW_COS):
+            out.extra["pole_axis_from_arm_rejected"] = f"sigma {alt[3]:.1f} deg or edge-on"
+            alt = None
+    sigma = None
     if axis_inconsistent:
         # the holes show the face tilted against the pole's measured axis: the mounting normal, made
-        # from that axis, would be off by as much. The pole's axis is then taken from its left image
-        # axis and the arm's 3D axis (the arm is bolted across the pole), and the normal from that;
-        # no screw direction rather than a wrong one where that is degenerate or uncertain
-        span = float(np.ptp((pts - c) @ d))
-        d_sigma = max(rms, 0.001) * math.sqrt(12.0 / max(len(pts), 2)) / max(span, 1e-3)
-        alt = pole_axis_from_arm(left_seg, d, rig, d_sigma, c)
+        # from that axis, would be off by as much; from the arm, or none rather than a wrong one
         if alt is None:
             out.extra["screw_direction_reason"] = "pole axis inconsistent with the holes"
-        else:
-            u_arm, u_cov, n_arm, n_sigma = alt
-            out.extra["pole_axis_from_arm"] = u_arm
-            out.extra["pole_axis_from_arm_cov"] = u_cov
-            out.extra["screw_sigma_mounting_deg"] = n_sigma
-            if n_sigma > _MAX_MOUNTING_SIGMA_DEG or abs(n_arm @ view) < _MIN_FACE_VIEW_COS:
-                out.extra["screw_direction_reason"] = (
-                    f"pole axis inconsistent with the holes; from the arm: sigma {n_sigma:.1f} deg")
-            else:
-                n_mount = n_arm
-                out.extra["screw_direction_mounting"] = n_mount
     elif pole is not None and pole.axis is not None:
         # the mounting: the front face contains the arm's axis and is parallel to the pole's axis
         n_mount = np.cross(d, pole.axis)
@@ -741,7 +748,7 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
             sigma = mounting_sigma_deg(d, pole.axis, pole.axis_cov)
             if sigma is not None:
                 out.extra["screw_sigma_mounting_deg"] = sigma
-                if sigma > _MAX_MOUNTING_SIGMA_DEG:
+                if sigma > _MAX_MOUNTING_SIGMA_DEG and alt is None:
                     # the pole's 3D axis is too uncertain (nearly parallel back-projected planes at a
                     # distance, ragged mask edges) for the normal made from it to be of use
                     out.extra["screw_direction_reason"] = (
@@ -749,6 +756,16 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
                     n_mount = None
         else:
             n_mount = None
+    if alt is not None and (axis_inconsistent or n_mount is None or sigma is None or alt[3] < sigma):
+        # the more certain of the two normals (the stereo pole axis' or the arm's); the arm's also
+        # replaces the pole's reported axis (Detector)
+        u_arm, u_cov, n_arm, n_sigma = alt
+        out.extra["pole_axis_from_arm"] = u_arm
+        out.extra["pole_axis_from_arm_cov"] = u_cov
+        out.extra["screw_sigma_mounting_deg"] = n_sigma
+        out.extra.pop("screw_direction_reason", None)
+        n_mount = n_arm
+        out.extra["screw_direction_mounting"] = n_mount
     out.screw_direction = _fuse_normals(stereo_normal, stereo_sigma, n_mount, d,
                                         out.extra.get("screw_sigma_mounting_deg"))
     return out
@@ -770,7 +787,8 @@ def pole_axis_from_arm(seg: PoleSegment2D, arm_axis: np.ndarray, rig: StereoRig,
 
     Returns:
         ``(u (3,), cov_u (3, 3), normal (3,), normal_sigma_deg)`` (the sigma of the normal's rotation about
-        ``d``), or ``None`` when ``m`` and ``d`` are within 3 degrees of parallel.
+        ``d``), or ``None`` when ``m`` and ``d`` are within 0.6 degrees of parallel (the returned sigma says how
+        well conditioned it is otherwise).
     """
     d0 = np.asarray(arm_axis, np.float64) / np.linalg.norm(arm_axis)
     x0, y0, x1, y1 = seg.bbox
@@ -786,7 +804,7 @@ def pole_axis_from_arm(seg: PoleSegment2D, arm_axis: np.ndarray, rig: StereoRig,
         m /= np.linalg.norm(m)
         u = np.cross(m, d)
         nu = float(np.linalg.norm(u))
-        if nu < 0.05:
+        if nu < 0.01:
             return None
         u /= nu
         if u[1] > 0:

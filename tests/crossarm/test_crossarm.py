@@ -237,7 +237,7 @@ def test_wrong_pole_axis_is_caught_by_the_holes_and_replaced_from_the_arm(tv, ri
     assert np.all(np.linalg.eigvalsh(out.extra["pole_axis_from_arm_cov"]) > -1e-12)
     n = out.screw_direction
     assert n is not None and _angle_deg(n, arm.normal) < 3.0 and n @ arm.center < 0
-    assert out.extra["screw_sigma_mounting_deg"] < 3.0
+    assert 0 < out.extra["screw_sigma_mounting_deg"] < 10.0     # the gate (conservative: the error is < 3)
 
 
 def test_offset_slope_is_robust_to_a_mismatched_hole():
@@ -250,3 +250,25 @@ def test_offset_slope_is_robust_to_a_mismatched_hole():
     assert beta == pytest.approx(0.3, abs=0.01) and 0 < se < 0.01
     assert _offset_slope(sg[:2], ci[:2], np.full(2, 0.01)) is None
     assert _offset_slope(np.zeros(5), ci[:5], np.full(5, 0.01)) is None
+
+
+def test_uncertain_pole_axis_gives_way_to_the_arms_when_the_holes_are_stereo_only(tv, rig):
+    """The 4 m scene with the pole's axis tipped 8 degrees and its covariance saying 8 degrees: the mounting
+    model is not built (its yaw is uncertain from there), so the holes are the stereo ones, whose line is
+    independent of the pole's axis; the normal from the arm is the more certain one and is used."""
+    kw = ARM_SCENES[1]
+    pole3d = tv.standard_pole(kw["distance"], kw["lateral"], kw["lean"], top_y=-0.9)
+    arm = tv.arm_on_pole(pole3d, pole3d.length - 0.35, kw["yaw"])
+    scene = tv.render(rig, pole3d, arm, ss=2, seed=11)
+    spec = PoleSpec()
+    left, right = describe_segment(scene.left_pole), describe_segment(scene.right_pole)
+    pole = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, spec)
+    tipped = cv2.Rodrigues(np.array([math.radians(8.0), 0.0, 0.0]))[0] @ pole.axis
+    pole.axis = tipped / np.linalg.norm(tipped)
+    pole.axis_cov = np.eye(3) * math.radians(8.0) ** 2
+    out = measure_crossarm(scene.left_bgr, scene.right_bgr, rig, left, right, pole, spec)
+    assert "mounting_model" in out.extra and "face_offset_slope" not in out.extra   # no model, no slope test
+    assert "pole_axis_from_arm" in out.extra
+    assert _angle_deg(out.extra["pole_axis_from_arm"], pole3d.axis) < 2.0
+    assert _angle_deg(out.screw_direction, arm.normal) < 3.0
+    assert _angle_deg(np.cross(out.axis, pole.axis), arm.normal) > 5.0      # what the tipped axis would give
