@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--verify-threshold", type=float, default=None,
                    help="in stereo pairs, also take segments scoring at least this (under the model's decision "
                    "threshold) whose 3D confirms a pole (diameter in the pole spec, both cameras' radii agree); "
-                   "default: the model's stored value, if any, else off")
+                   "default: the model's stored value, if any and --threshold is not given, else off")
     p.add_argument("--partner-threshold", type=float, default=None,
                    help="in stereo pairs, right-image segments scoring at least this are the candidate partners "
                    "that give a left pole its 3D (a right segment is never a pole on its own); default: 0.6 x the "

@@ -40,7 +40,12 @@ def register(subparsers) -> None:
                    "them when the model accepts the union; see docs/perception.md)")
     p.add_argument("--threshold", type=float, default=None, metavar="T",
                    help="decision threshold for every polenet model instead of its own (e.g. to compare models "
-                   "at one operating point, or to choose one on a validation set); not the OpenCV peer's")
+                   "at one operating point, or to choose one on a validation set); not the OpenCV peer's. A model's "
+                   "stored stereo verification (segments down to its verify threshold whose 3D confirms a pole) is "
+                   "then off unless --verify-threshold is given too")
+    p.add_argument("--verify-threshold", type=float, default=None, metavar="T",
+                   help="stereo verification threshold for every polenet model instead of its own (--verify-threshold "
+                   "1 turns it off)")
     p.add_argument("--bins", type=_bins, default=None, metavar="2-5,5-10,10-15",
                    help="distance bins in metres (default 2-5,5-10,10-15)")
     p.add_argument("--worst", type=int, default=12, metavar="K", help="images in each worst-case grid (default 12)")
@@ -55,8 +60,9 @@ def run(args) -> int:
 
     if args.limit is not None and args.limit <= 0:
         raise UsageError(f"--limit must be positive, got {args.limit}")
-    if args.threshold is not None and not 0.0 <= args.threshold <= 1.0:
-        raise UsageError(f"--threshold must be in [0, 1], got {args.threshold}")
+    for flag, value in (("--threshold", args.threshold), ("--verify-threshold", args.verify_threshold)):
+        if value is not None and not 0.0 <= value <= 1.0:
+            raise UsageError(f"{flag} must be in [0, 1], got {value}")
     if args.worst < 0:
         raise UsageError(f"--worst must be >= 0, got {args.worst}")
     try:
@@ -67,10 +73,12 @@ def run(args) -> int:
     command = ("polenet evaluate " + shlex.quote(args.dataset) + "".join(f" --model {shlex.quote(m)}" for m in models)
                + f" --out-dir {shlex.quote(args.out_dir)}" + (f" --limit {args.limit}" if args.limit else "")
                + (" --iou mask" if args.iou == "mask" else "") + (" --no-axis-rule" if args.no_axis_rule else "") + (" --no-merge" if args.no_merge else "")
-               + (f" --threshold {args.threshold:g}" if args.threshold is not None else ""))
+               + (f" --threshold {args.threshold:g}" if args.threshold is not None else "")
+               + (f" --verify-threshold {args.verify_threshold:g}" if args.verify_threshold is not None else ""))
     report = evaluate_dataset(args.dataset, models, args.out_dir, limit=args.limit, bins=bins, iou=args.iou,
                               axis_rule=not args.no_axis_rule, worst=args.worst, progress=not args.no_progress,
-                              command=command, merge=not args.no_merge, threshold=args.threshold)
+                              command=command, merge=not args.no_merge, threshold=args.threshold,
+                              verify_threshold=args.verify_threshold)
     print(format_summary(report))
     print(f"report: {args.out_dir}/report.md (figures and report.json beside it)")
     return 0

@@ -88,7 +88,8 @@ class Detector:
             is a pole when its stereo measurement verifies it: paired with a right segment, measured
             in 3D, the diameter inside the pole spec's range and the two cameras' radii within
             ``VERIFY_RADIUS_AGREEMENT`` of each other (a pole is round). ``None`` takes the model's
-            metadata ``verify_threshold`` where it has one, else ``threshold`` (off).
+            metadata ``verify_threshold`` where it has one and ``threshold`` is not given, else
+            ``threshold`` (off).
         merge: join the collinear fragments of an accepted near-vertical segment (cut by its
             cross-arm, its shading, wires) into one segment when the model accepts the union
             (:func:`polenet.runtime.merge.merge_collinear`).
@@ -107,7 +108,10 @@ class Detector:
         self.spec = spec if spec is not None else load_spec(None)
         meta = model.metadata
         self.threshold = float(threshold if threshold is not None else meta.get("decision_threshold", 0.5))
-        vt = verify_threshold if verify_threshold is not None else meta.get("verify_threshold")
+        # a threshold given without a verification threshold is the whole operating point: the model's
+        # stored verification is for its own threshold, and is off then
+        vt = verify_threshold if verify_threshold is not None else (
+            meta.get("verify_threshold") if threshold is None else None)
         self.verify_threshold = min(self.threshold, float(vt)) if isinstance(vt, (int, float)) else self.threshold
         self.partner_threshold = min(self.verify_threshold, float(
             partner_threshold if partner_threshold is not None else PARTNER_FRACTION * self.threshold))

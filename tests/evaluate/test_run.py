@@ -126,14 +126,15 @@ def test_threshold_overrides_the_models_own(stereo_dataset, tmp_path):
     own = json.loads((out / "report.json").read_text())["models"][0]
     out = tmp_path / "strict"
     assert main(["evaluate", str(stereo_dataset), "--model", "stereo", "--model", "opencv-peer", "--out-dir", str(out),
-                 "--no-progress", "--threshold", "1.0"]) == 0
+                 "--no-progress", "--threshold", "1.0", "--verify-threshold", "1.0"]) == 0
     doc = json.loads((out / "report.json").read_text())
     strict, peer = doc["models"]
     assert own["detection"]["tp"] >= 1 and own["model_info"]["threshold"] < 1.0
-    assert strict["model_info"]["threshold"] == 1.0
+    assert own["model_info"]["verify_threshold"] == pytest.approx(0.6)      # the shipped stereo's
+    assert strict["model_info"]["threshold"] == 1.0 and strict["model_info"]["verify_threshold"] == 1.0
     assert strict["detection"]["tp"] == 0 and strict["detection"]["fn"] == strict["labelled_poles"]
     assert peer["detection"]["tp"] == 2
-    assert "--threshold 1" in doc["command"]
+    assert "--threshold 1 --verify-threshold 1" in doc["command"]
 
 
 def test_missing_dataset_is_one_line_error(tmp_path, capsys):

@@ -211,8 +211,11 @@ def test_stereo_verification_admits_a_low_scoring_pole(demo):
     measurement confirms it (paired, measured, diameter in the spec, both cameras' radii agree)."""
     rig = StereoRig.load(demo / "calib.yaml")
     left, right = cv2.imread(str(demo / "left.png")), cv2.imread(str(demo / "right.png"))
+    assert Detector.load("stereo", rig=rig).verify_threshold == pytest.approx(0.6)  # the shipped file's
+    assert Detector.load("stereo-fast", rig=rig).verify_threshold == Detector.load("stereo-fast").threshold  # off
+    # a threshold of one's own is the whole operating point: the stored verification is off with it
     strict = Detector.load("stereo", rig=rig, threshold=0.999)
-    assert strict.verify_threshold == 0.999  # off unless asked for (the shipped file has none)
+    assert strict.verify_threshold == 0.999
     assert not strict.detect(left, right).poles
     verifying = Detector.load("stereo", rig=rig, threshold=0.999, verify_threshold=0.3)
     poles = verifying.detect(left, right).poles
@@ -257,6 +260,8 @@ def test_a_weak_right_partner_gives_a_confident_left_pole_its_3d(demo):
     assert p.right is not None and p.score == pytest.approx(full.score)
     assert np.linalg.norm(np.asarray(p.position) - np.asarray(full.position)) < 0.05
     assert abs(p.diameter - full.diameter) < 0.01
-    # partners held to the decision threshold: the left pole stays, in 2D only
-    (q,) = Detector.load("stereo", rig=rig, threshold=0.9, partner_threshold=0.9).detect(left, cut).poles
+    # partners held to the decision threshold (and no stereo verification, whose candidates are partners
+    # too): the left pole stays, in 2D only
+    strict = Detector.load("stereo", rig=rig, threshold=0.9, verify_threshold=0.9, partner_threshold=0.9)
+    (q,) = strict.detect(left, cut).poles
     assert q.right is None and q.position is None and q.diameter is None
