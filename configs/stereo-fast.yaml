@@ -1,4 +1,4 @@
-# The shipped `stereo-fast` model (session 6): the shipped `stereo` network (runs/stereo4) with its colour, edge and
+# The shipped `stereo-fast` model (sessions 6-7; session 7 starts it from session 6's stereo, see configs/README.md): the shipped `stereo` network (runs/stereo4) with its colour, edge and
 # segment stages at half resolution (max_side 384: a quarter of the pixels) and its PixelNet at stride 1
 # there, so that the PixelNet sees what it saw before (stride 2 on the full image is the same 2x2 average).
 # Starts from stereo4's weights (model.init_weights, on the command line, see configs/README.md), no
