@@ -55,6 +55,7 @@ _MAX_STEREO_SIGMA_DEG = 3.0  # a stereo face plane alone is used when at least t
 _MAX_MOUNTING_SIGMA_DEG = 10.0  # the pole axis's uncertainty turned into the mounting normal's: above this, no normal
 _MAX_STEREO_SIGMA_FUSE_DEG = 1.0  # a stereo face plane less certain than this is not fused
 _MAX_MODEL_YAW_SIGMA_DEG = 1.0  # the mounting model's arm yaw must be at least this certain (1 sigma)
+_MAX_MODEL_DRIFT_M = 0.01   # the mounting model may move the outermost stereo hole this far along its face normal
 _MODEL_SIGMA_M = 0.005     # the mounting model's own error (arm depth, a bolt's seat), 1 sigma
 _HOLE_CENTROID_PX = 0.3       # a hole's centroid noise, px, times its diameter in px (0.06 px at 5 px, 0.2 at 1.5)
 _MATCH_WINDOW_PX = 9.0       # NCC window side assumed for the face points' error correlation (match_points' default is now 11)
@@ -605,7 +606,7 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
                 beta, se_beta = fit
                 out.extra["face_offset_slope"] = beta
                 out.extra["face_offset_slope_se"] = se_beta
-                tilted = abs(beta) > 3.0 * se_beta and abs(beta) > math.tan(math.radians(3.0))
+                tilted = abs(beta) > 3.0 * se_beta and abs(beta) * float(np.max(np.abs(sg))) > _MAX_MODEL_DRIFT_M
                 axis_inconsistent = tilted
             med = float(np.median(ci))
             good = np.abs(ci - med) <= 3.0 * np.maximum(si, 1e-4)
