@@ -762,6 +762,10 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
         # replaces the pole's reported axis (Detector)
         u_arm, u_cov, n_arm, n_sigma = alt
         out.extra["pole_axis_from_arm"] = u_arm
+        out.extra["pole_axis_from_arm_reason"] = (
+            "the stereo axis is inconsistent with the holes" if axis_inconsistent else
+            "no usable stereo axis" if n_mount is None or sigma is None else
+            f"more certain: {n_sigma:.1f} against {sigma:.1f} deg")
         out.extra["pole_axis_from_arm_cov"] = u_cov
         out.extra["screw_sigma_mounting_deg"] = n_sigma
         out.extra.pop("screw_direction_reason", None)

@@ -275,8 +275,9 @@ class Detector:
                 continue
             if "pole_axis_from_arm" in arm.extra and poles[k].axis is not None:
                 # the holes showed the pole's stereo axis off (its depth tilt: the two views' planes
-                # nearly parallel); the axis from the left image axis and the arm's 3D axis replaces it
-                log.info("pole %d: axis from its cross-arm (stereo axis inconsistent with the holes)", k)
+                # nearly parallel), or the axis from the left image axis and the arm's 3D axis is the
+                # more certain (docs/geometry.md, the cross-arm's step 6): it replaces the stereo one
+                log.info("pole %d: axis from its cross-arm (%s)", k, arm.extra.get("pole_axis_from_arm_reason"))
                 poles[k].axis = np.asarray(arm.extra["pole_axis_from_arm"], np.float64)
                 poles[k].inclination_deg = inclination_deg(poles[k].axis)
                 poles[k].extra["axis_cov"] = arm.extra["pole_axis_from_arm_cov"]
