@@ -799,13 +799,33 @@ def _seeds_estimate(left: PoleSegment2D, right: PoleSegment2D, left_bgr: np.ndar
 
 def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_bgr: np.ndarray | None,
                  right_bgr: np.ndarray | None, rig: StereoRig | None, spec: PoleSpec | None = None,
-                 sigma_px: float = 0.25, method: str = "planes", refine: bool = True) -> PoleMeasurement:
+                 sigma_px: float = 0.25, method: str = "planes", refine: bool = True,
+                 texture: bool = True) -> PoleMeasurement:
     """Measure a pole in 3D from its left and right segments (see :func:`_measure_pole`).
 
     When the measurement fails the spec's diameter gate and a segment carries a second edge hypothesis
     (``alternative``: holes inside the silhouette bridged or not), the other combinations are measured
-    too and the first that passes the gate is returned.
+    too and the first that passes the gate is returned. With ``texture`` (and both images) the axis'
+    tilt towards the cameras is then re-measured from the pole's surface texture
+    (:func:`texture_axis`, :func:`fuse_texture_axis`; ``extra["axis_tilt"]`` says how it was set).
     """
+    m = _measure_pole_gated(left_seg, right_seg, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
+    if (texture and m.measured and m.axis is not None and right_seg is not None and left_bgr is not None
+            and right_bgr is not None and m.position is not None):
+        tx = texture_axis(m.left if m.left is not None else left_seg, left_bgr, right_bgr, rig, float(m.position[2]))
+        if tx is None:
+            m.extra["axis_tilt"] = "silhouettes (too few texture matches)"
+        else:
+            m.axis, m.axis_cov, how = fuse_texture_axis(m.axis, m.axis_cov, tx)
+            m.inclination_deg = inclination_deg(m.axis)
+            m.extra["axis_tilt"] = how
+            m.extra["axis_texture_sigma_deg"] = math.degrees(tx[1])
+    return m
+
+
+def _measure_pole_gated(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_bgr: np.ndarray | None,
+                        right_bgr: np.ndarray | None, rig: StereoRig | None, spec: PoleSpec | None,
+                        sigma_px: float, method: str, refine: bool) -> PoleMeasurement:
     if refine and right_seg is not None and left_bgr is not None and right_bgr is not None:
         snapped = (snap_edges(left_seg, left_bgr), snap_edges(right_seg, right_bgr))
         # a shadowed half is the pole's surface under the light, seen alike by both cameras: the same
@@ -899,3 +919,221 @@ def _measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left
     if m.diameter is not None and spec is not None:
         m.diameter_ok = bool(spec.diameter_min_m <= m.diameter <= spec.diameter_max_m)
     return m
+
+
+# ------------------------------------------------------------------------ the axis from surface texture
+_TEXTURE_POINTS = 48        # rows sampled along the image axis
+_TEXTURE_WINDOW_H = 11      # correlation window height, pixels (its width follows the pole's width)
+_TEXTURE_MIN_NCC = 0.6      # a sample whose best normalised correlation is lower is not used
+_TEXTURE_MIN_MARGIN = 0.05  # ... or whose second peak (3 px or more away) comes this close
+_TEXTURE_MIN_POINTS = 8     # fewer matched samples: no texture axis
+_TEXTURE_SEARCH = 0.35      # disparities searched: the centroid's depth x (1 -+ this)
+_TEXTURE_DISP_SIGMA_PX = 0.1  # floor of a sample's disparity noise, pixels
+_TEXTURE_MODEL_SIGMA_DEG = 0.5  # the surface line's own departure from the axis (a pole's taper, its shading)
+
+
+def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarray, rig: StereoRig,
+                 depth_m: float) -> tuple[np.ndarray, float, int, np.ndarray] | None:
+    """The pole's 3D direction from its surface texture: points along the image axis matched in the right image.
+
+    The silhouettes fix the plane through the left camera and the pole's image axis precisely, but the
+    axis' tilt inside that plane (towards or away from the cameras) comes from intersecting it with the
+    right camera's plane, which is nearly parallel to it: a ragged mask edge turns it by degrees
+    (docs/geometry.md). Points of the pole's surface along its image axis, matched by normalised
+    correlation along their epipolar lines (searched over depths ``depth_m`` x (1 -+ 0.35)), triangulated
+    and fitted with a line (twice refitted without the points beyond 3 robust sigmas), measure that tilt
+    from the disparity's change along the pole instead. The visible surface line of a cylinder is
+    parallel to its axis (of a tapered pole, within its taper, 0.4 degrees for the spec's poles).
+
+    Args:
+        seg: the left segment (``axis_point``, ``axis_direction``, ``mask``, edge widths).
+        left_gray, right_gray: (H, W) uint8 grey images, or the BGR images (uint8/uint16): only the
+            crops the samples read are made grey.
+        rig: the stereo rig.
+        depth_m: the pole's depth at its centroid (from the silhouettes), metres.
+
+    Returns:
+        ``(direction (3,), sigma_rad, n_points, plane_normal (3,))``: the unit direction (up, negative y)
+        projected into the left axis plane, the standard deviation of its tilt in that plane (from the
+        fit's residuals, at least that of ``_TEXTURE_DISP_SIGMA_PX`` per point, combined with the
+        model's own ``_TEXTURE_MODEL_SIGMA_DEG``), the points used, the plane's unit normal; ``None`` with fewer than
+        ``_TEXTURE_MIN_POINTS`` matches, a mask too short or no left plane.
+    """
+    from polenet.stereo import triangulate
+
+    if seg.mask is None or not (depth_m > 0 and math.isfinite(depth_m)):
+        return None
+    mask = seg.mask
+    h, w = mask.shape
+    ys = np.flatnonzero(mask.any(1))
+    if len(ys) < 2 * _TEXTURE_WINDOW_H:
+        return None
+    ap, ad = np.asarray(seg.axis_point, np.float64), np.asarray(seg.axis_direction, np.float64)
+    if abs(ad[1]) < 0.3:
+        return None
+    half_h = _TEXTURE_WINDOW_H // 2
+    width = seg.width_px() or 0.0
+    half_w = int(np.clip(0.25 * width, 2, 5))
+    vs = np.linspace(ys.min() + half_h + 1, ys.max() - half_h - 1, _TEXTURE_POINTS)
+    us = ap[0] + (vs - ap[1]) / ad[1] * ad[0]
+    inside = (us >= half_w + 1) & (us < w - half_w - 2)
+    ui, vi = np.round(us).astype(int), np.round(vs).astype(int)
+    inside &= mask[np.clip(vi, 0, h - 1), np.clip(ui, 0, w - 1)]
+    uv = np.stack([us, vs], 1)[inside]
+    if len(uv) < _TEXTURE_MIN_POINTS:
+        return None
+    rays = np.c_[_undistort(uv, rig.K1, rig.D1), np.ones(len(uv))]
+    rvec = cv2.Rodrigues(rig.R)[0]
+    near, far = depth_m * (1.0 - _TEXTURE_SEARCH), depth_m * (1.0 + _TEXTURE_SEARCH)
+    ends = np.concatenate([rays * near, rays * far])
+    proj, _ = cv2.projectPoints(ends.reshape(-1, 1, 3), rvec, rig.T, rig.K2, rig.D2)
+    proj = proj.reshape(2, len(uv), 2)
+    dy, dx = np.mgrid[-half_h:half_h + 1, -half_w:half_w + 1].astype(np.float32)
+    right_uv = np.full((len(uv), 2), np.nan)
+    a_all, b_all = proj[0], proj[1]
+    lengths = np.linalg.norm(b_all - a_all, axis=1)
+    usable = (lengths >= 2.0) & (lengths <= 400.0)
+    if usable.sum() < _TEXTURE_MIN_POINTS:
+        return None
+    idx = np.flatnonzero(usable)
+    e = (b_all[idx] - a_all[idx]) / lengths[idx, None]
+    nrm = np.stack([-e[:, 1], e[:, 0]], 1)
+    # every sample's strip along its epipolar segment, in one remap: strip k, column j is the point
+    # a_k + (j - half_w) e_k, its rows across the segment; shorter segments are padded at their far end
+    n_cols = int(math.ceil(float(lengths[idx].max()))) + 2 * half_w + 1
+    steps = np.arange(n_cols, dtype=np.float32) - half_w
+    rows_off = np.arange(-half_h, half_h + 1, dtype=np.float32)
+    a = a_all[idx].astype(np.float32)
+    mx = (a[:, 0, None, None] + steps[None, None, :] * e[:, 0, None, None] + rows_off[None, :, None] * nrm[:, 0, None, None])
+    my = (a[:, 1, None, None] + steps[None, None, :] * e[:, 1, None, None] + rows_off[None, :, None] * nrm[:, 1, None, None])
+    k_h = 2 * half_h + 1
+    px = (uv[idx, 0, None, None] + dx[None]).astype(np.float32).reshape(-1, dx.shape[1])
+    py = (uv[idx, 1, None, None] + dy[None]).astype(np.float32).reshape(-1, dx.shape[1])
+    # only the crops that the samples read are made grey (the images may be BGR)
+    r_crop, (rx0, ry0) = _grey_crop(right_gray, mx, my)
+    l_crop, (lx0, ly0) = _grey_crop(left_gray, px, py)
+    strips = cv2.remap(r_crop, (mx - rx0).reshape(-1, n_cols).astype(np.float32),
+                       (my - ry0).reshape(-1, n_cols).astype(np.float32), cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE).reshape(len(idx), k_h, n_cols)
+    patches = cv2.remap(l_crop, px - lx0, py - ly0, cv2.INTER_LINEAR).reshape(len(idx), k_h, -1)
+    textured = patches.reshape(len(idx), -1).std(1) >= 2.0
+    for q, k in enumerate(idx):
+        if not textured[q]:
+            continue
+        valid = int(math.ceil(float(lengths[k]))) + 1           # shifts inside this sample's own segment
+        score = cv2.matchTemplate(strips[q, :, :valid + 2 * half_w], patches[q], cv2.TM_CCOEFF_NORMED)[0]
+        j = int(np.argmax(score))
+        best = float(score[j])
+        if best < _TEXTURE_MIN_NCC or j == 0 or j == len(score) - 1:
+            continue
+        second = max(float(score[:max(j - 2, 0)].max(initial=-1.0)), float(score[j + 3:].max(initial=-1.0)))
+        if second > best - _TEXTURE_MIN_MARGIN:
+            continue
+        cm, cp = float(score[j - 1]), float(score[j + 1])
+        den = cm - 2.0 * best + cp
+        off = 0.5 * (cm - cp) / den if den < 0 else 0.0
+        right_uv[k] = a_all[k] + (j + float(np.clip(off, -0.5, 0.5))) * e[q]
+    good = np.all(np.isfinite(right_uv), 1)
+    if good.sum() < _TEXTURE_MIN_POINTS:
+        return None
+    X = triangulate(uv[good], right_uv[good], rig)
+    X = X[np.all(np.isfinite(X), 1)]
+    if len(X) < _TEXTURE_MIN_POINTS:
+        return None
+    keep = np.ones(len(X), bool)
+    for _ in range(3):
+        c = X[keep].mean(0)
+        d = np.linalg.svd(X[keep] - c, full_matrices=False)[2][0]
+        r = np.linalg.norm(np.cross(X - c, d), axis=1)
+        scale = max(1.4826 * float(np.median(r[keep])), 0.003)
+        new = r <= 3.0 * scale
+        if new.sum() < _TEXTURE_MIN_POINTS or np.array_equal(new, keep):
+            break
+        keep = new
+    if keep.sum() < _TEXTURE_MIN_POINTS:
+        return None
+    c = X[keep].mean(0)
+    d = np.linalg.svd(X[keep] - c, full_matrices=False)[2][0]
+    s = (X[keep] - c) @ d
+    sxx = float(np.sum((s - s.mean()) ** 2))
+    if sxx < 1e-4:
+        return None
+    # the left plane of the image axis
+    r2 = np.c_[_undistort(np.stack([ap, ap + 50.0 * ad]), rig.K1, rig.D1), np.ones(2)]
+    m = np.cross(r2[0], r2[1])
+    if np.linalg.norm(m) < 1e-12:
+        return None
+    m /= np.linalg.norm(m)
+    dp = d - (d @ m) * m
+    if np.linalg.norm(dp) < 0.5:
+        return None
+    dp /= np.linalg.norm(dp)
+    if dp[1] > 0:
+        dp = -dp
+    res = np.linalg.norm(np.cross(X[keep] - c, d), axis=1)
+    dof = max(int(keep.sum()) - 2, 1)
+    s_res = math.sqrt(float(np.sum(res ** 2)) / dof)
+    s_floor = float(c[2]) ** 2 * _TEXTURE_DISP_SIGMA_PX / (rig.focal_px * rig.baseline)
+    sigma = math.hypot(max(s_res, s_floor) / math.sqrt(sxx), math.radians(_TEXTURE_MODEL_SIGMA_DEG))
+    return dp, float(sigma), int(keep.sum()), m
+
+
+def _grey_crop(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+    """The uint8 grey crop of ``image`` (grey or BGR) that holds the sample coordinates, and its origin."""
+    from polenet.imageio import to_gray_u8
+
+    h, w = image.shape[:2]
+    x0 = int(np.clip(math.floor(float(mx.min())) - 2, 0, w - 1))
+    x1 = int(np.clip(math.ceil(float(mx.max())) + 3, x0 + 1, w))
+    y0 = int(np.clip(math.floor(float(my.min())) - 2, 0, h - 1))
+    y1 = int(np.clip(math.ceil(float(my.max())) + 3, y0 + 1, h))
+    crop = image[y0:y1, x0:x1]
+    grey = crop if crop.ndim == 2 and crop.dtype == np.uint8 else to_gray_u8(crop)
+    return np.ascontiguousarray(grey), (x0, y0)
+
+
+def fuse_texture_axis(axis: np.ndarray, axis_cov: np.ndarray | None, texture: tuple, prefer_texture: bool = True,
+                      fuse: bool = True) -> tuple[np.ndarray, np.ndarray, str]:
+    """The silhouettes' axis and the texture's (:func:`texture_axis`) combined inside the left axis plane.
+
+    Both lie in the plane through the left camera and the pole's image axis; what differs is the tilt
+    inside it. With ``e1`` the silhouettes' axis in the plane and ``e2`` the plane's direction across
+    it, the texture's tilt ``theta_t`` (sigma ``sigma_t``) and the silhouettes' (0, sigma ``sqrt(e2' C
+    e2)`` from ``axis_cov``) are averaged by inverse variance where they agree within 3 combined sigmas;
+    where they do not, the texture's is taken (``prefer_texture``; the silhouettes' tilt fails by tens of
+    degrees with a ragged mask edge while its covariance, made from the edges' scatter, says a few).
+
+    Returns:
+        ``(axis (3,), axis_cov (3, 3), how)``, ``how`` one of ``"fused"``, ``"texture"``, ``"silhouettes"``.
+    """
+    d_t, s_t, _, mn = texture
+    a = np.asarray(axis, np.float64)
+    e1 = a - (a @ mn) * mn
+    if np.linalg.norm(e1) < 1e-6:
+        return a, axis_cov, "silhouettes"
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(mn, e1)
+    theta_t = math.atan2(float(d_t @ e2), float(d_t @ e1))
+    if axis_cov is None:
+        s_p2 = math.inf
+        s_perp2 = 0.0
+    else:
+        C = np.asarray(axis_cov, np.float64)
+        s_p2 = max(float(e2 @ C @ e2), 1e-12)
+        s_perp2 = max(float(mn @ C @ mn), 0.0)
+    s_t2 = max(s_t, 1e-6) ** 2
+    if math.isfinite(s_p2) and abs(theta_t) <= 3.0 * math.sqrt(s_p2 + s_t2):
+        if not fuse:
+            return a, axis_cov, "silhouettes (texture agrees)"
+        theta, var, how = theta_t * s_p2 / (s_p2 + s_t2), s_p2 * s_t2 / (s_p2 + s_t2), "fused"
+    elif prefer_texture or not math.isfinite(s_p2) or s_t2 < s_p2:
+        theta, var, how = theta_t, s_t2, "texture"
+    else:
+        return a, axis_cov, "silhouettes"
+    new = math.cos(theta) * e1 + math.sin(theta) * e2
+    new /= np.linalg.norm(new)
+    if new[1] > 0:
+        new = -new
+    e2n = np.cross(mn, new)
+    cov = var * np.outer(e2n, e2n) + s_perp2 * np.outer(mn, mn)
+    return new, cov, how

@@ -130,9 +130,15 @@ def test_pole_measurement_against_truth(scene, rig):
     assert np.linalg.norm(err) < bound, (err, bound)               # well inside the stereo bound
     assert abs(m.diameter - d_true) < 0.01                          # 1 cm
     ang = math.degrees(math.acos(min(1.0, float(m.axis @ scene.pole.axis))))
-    assert ang < 0.5                                                # same sign: both point up
-    assert m.axis[1] < 0 and abs(np.linalg.norm(m.axis) - 1) < 1e-12
-    assert abs(m.inclination_deg - inclination_deg(scene.pole.axis)) < 0.5
+    # the default fuses the silhouettes' tilt with the surface texture's (0.5-1 degree of matching noise
+    # here); the silhouettes alone, on these exact masks, are within 0.5 degrees
+    assert ang < 1.0                                                # same sign: both point up
+    assert m.axis[1] < 0 and abs(np.linalg.norm(m.axis) - 1) < 1e-9
+    assert abs(m.inclination_deg - inclination_deg(scene.pole.axis)) < 1.0
+    assert m.extra["axis_tilt"] in ("fused", "texture")
+    alone = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec(), texture=False)
+    assert math.degrees(math.acos(min(1.0, float(alone.axis @ scene.pole.axis)))) < 0.5
+    assert "axis_tilt" not in alone.extra
     cov = m.position_cov
     np.testing.assert_allclose(cov, cov.T, atol=1e-15)
     assert np.all(np.linalg.eigvalsh(cov) > -1e-15)
@@ -257,3 +263,38 @@ def test_axis_covariance_is_honest(scene, rig):
     assert float(m.axis @ S @ m.axis) < 1e-3 * float(np.trace(S)) + 1e-15
     err = math.acos(min(1.0, float(m.axis @ scene.pole.axis)))
     assert err < 3.0 * math.sqrt(float(np.trace(S))) + 1e-4
+
+
+def test_texture_corrects_the_tilt_of_a_ragged_silhouette(rig):
+    """The right mask cut by 0 px at the bottom to 6 px at the top (a mask edge lost to shading): the two
+    cameras' axis planes turn the 3D axis 9.6 degrees towards the cameras; the surface texture matched
+    along the left image axis puts it back within 1 degree (docs/geometry.md)."""
+    from polenet.runtime.pole import texture_axis
+    from polenet.imageio import to_gray_u8
+
+    pole = tv.standard_pole(r_bottom=0.15, r_top=0.105, top_y=-3.0, distance=4.0, lateral=0.1, lean_deg=(0.0, 4.0))
+    sc = tv.render(rig, pole, None, ss=2, seed=1)
+    mask = sc.right_pole.copy()
+    rows = np.flatnonzero(mask.any(1))
+    for v in rows:
+        cols = np.flatnonzero(mask[v])
+        cut = int(round(6.0 * (rows.max() - v) / (rows.max() - rows.min())))
+        if cut:
+            mask[v, cols[-cut:]] = False
+    left, right = describe_segment(sc.left_pole), describe_segment(mask)
+    angle = lambda a: math.degrees(math.acos(min(1.0, abs(float(a @ pole.axis)))))
+    bad = measure_pole(left, right, sc.left_bgr, sc.right_bgr, rig, PoleSpec(), texture=False)
+    good = measure_pole(left, right, sc.left_bgr, sc.right_bgr, rig, PoleSpec())
+    assert angle(bad.axis) > 5.0
+    assert angle(good.axis) < 1.0 and good.extra["axis_tilt"] in ("fused", "texture")
+    np.testing.assert_allclose(good.position, bad.position)          # the tilt alone moves
+    tx = texture_axis(left, to_gray_u8(sc.left_bgr), to_gray_u8(sc.right_bgr), rig, float(good.position[2]))
+    d, sigma, n, normal = tx
+    assert n >= 12 and 0 < math.degrees(sigma) < 2.0 and abs(float(d @ normal)) < 1e-9 and d[1] < 0
+    # a flat, textureless pole gives no texture axis (and the silhouettes' tilt stays)
+    flat_l, flat_r = sc.left_bgr.copy(), sc.right_bgr.copy()
+    flat_l[sc.left_pole] = 128
+    flat_r[sc.right_pole] = 128
+    assert texture_axis(left, to_gray_u8(flat_l), to_gray_u8(flat_r), rig, float(good.position[2])) is None
+    m = measure_pole(left, describe_segment(sc.right_pole), flat_l, flat_r, rig, PoleSpec())
+    assert m.extra["axis_tilt"].startswith("silhouettes")
