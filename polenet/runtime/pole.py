@@ -814,7 +814,7 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
             and right_bgr is not None and m.position is not None):
         tx = texture_axis(m.left if m.left is not None else left_seg, left_bgr, right_bgr, rig, float(m.position[2]))
         if tx is None:
-            m.extra["axis_tilt"] = "silhouettes (too few texture matches)"
+            m.extra["axis_tilt"] = "silhouettes (no texture axis: too few matches)"
         else:
             m.axis, m.axis_cov, how = fuse_texture_axis(m.axis, m.axis_cov, tx)
             m.inclination_deg = inclination_deg(m.axis)
