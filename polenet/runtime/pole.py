@@ -30,7 +30,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import cv2
 import numpy as np
@@ -800,7 +800,7 @@ def _seeds_estimate(left: PoleSegment2D, right: PoleSegment2D, left_bgr: np.ndar
 def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_bgr: np.ndarray | None,
                  right_bgr: np.ndarray | None, rig: StereoRig | None, spec: PoleSpec | None = None,
                  sigma_px: float = 0.25, method: str = "planes", refine: bool = True,
-                 texture: bool = True) -> PoleMeasurement:
+                 texture: bool = True, texture_position: bool = True) -> PoleMeasurement:
     """Measure a pole in 3D from its left and right segments (see :func:`_measure_pole`).
 
     When the measurement fails the spec's diameter gate and a segment carries a second edge hypothesis
@@ -819,8 +819,58 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
             m.axis, m.axis_cov, how = fuse_texture_axis(m.axis, m.axis_cov, tx)
             m.inclination_deg = inclination_deg(m.axis)
             m.extra["axis_tilt"] = how
-            m.extra["axis_texture_sigma_deg"] = math.degrees(tx[1])
+            m.extra["axis_texture_sigma_deg"] = math.degrees(tx.sigma)
+            if texture_position and m.diameter is not None:
+                m.position, m.position_cov, m.extra["position_depth"] = fuse_texture_position(
+                    m.position, m.position_cov, tx, m.left if m.left is not None else left_seg, rig,
+                    0.5 * float(m.diameter))
     return m
+
+
+def fuse_texture_position(position: np.ndarray, position_cov: np.ndarray | None, texture: TextureAxis,
+                          seg: PoleSegment2D, rig: StereoRig, radius_m: float
+                          ) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """The silhouettes' axis point and the texture's, combined along the left centroid's ray.
+
+    The texture's surface line meets the ray through the left centroid (on the pole's image axis) at
+    the pole's front surface; the axis lies ``r / sin(angle between ray and line)`` behind it (``r`` the
+    silhouettes' radius). Along that ray the two depths are averaged by inverse variance (the
+    silhouettes' from ``position_cov``; the texture's, its line's centre sigma and 5 mm for the radius)
+    where they agree within 3 combined sigmas; else the more certain one is kept. A ragged mask edge
+    moves the silhouettes' point along the ray by decimetres (a 1280x720 rig, docs/geometry.md), the
+    texture's by its matching noise.
+
+    Returns:
+        ``(position (3,), position_cov, how)`` with ``how`` ``"fused"``, ``"texture"`` or ``"silhouettes"``.
+    """
+    p = np.asarray(position, np.float64)
+    rhat = np.r_[_undistort(np.asarray(seg.centroid, np.float64)[None], rig.K1, rig.D1)[0], 1.0]
+    rhat /= np.linalg.norm(rhat)
+    d = np.asarray(texture.direction, np.float64)
+    c = np.asarray(texture.line_point, np.float64)
+    A = np.array([[1.0, -(rhat @ d)], [rhat @ d, -(d @ d)]])
+    if abs(np.linalg.det(A)) < 1e-9:
+        return p, position_cov, "silhouettes"
+    lam, _ = np.linalg.solve(A, np.array([rhat @ c, d @ c]))
+    sin = math.sqrt(max(1.0 - float(rhat @ d) ** 2, 1e-6))
+    p_t = (lam + radius_m / sin) * rhat
+    delta = float((p_t - p) @ rhat)
+    s_t2 = texture.line_point_sigma ** 2 + _TEXTURE_RADIUS_SIGMA_M ** 2
+    if position_cov is None:
+        return p, position_cov, "silhouettes"
+    C = np.asarray(position_cov, np.float64)
+    s_p2 = max(float(rhat @ C @ rhat), 1e-12)
+    if abs(delta) <= 3.0 * math.sqrt(s_p2 + s_t2):
+        w, var, how = s_p2 / (s_p2 + s_t2), s_p2 * s_t2 / (s_p2 + s_t2), "fused"
+    elif s_t2 < s_p2:
+        w, var, how = 1.0, s_t2, "texture"
+    else:
+        return p, position_cov, "silhouettes"
+    new = p + w * delta * rhat
+    cov = C + (var - s_p2) * np.outer(rhat, rhat)
+    evals, evecs = np.linalg.eigh(0.5 * (cov + cov.T))
+    cov = (evecs * np.clip(evals, 0.0, None)) @ evecs.T
+    return new, cov, how
 
 
 def _measure_pole_gated(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_bgr: np.ndarray | None,
@@ -930,10 +980,22 @@ _TEXTURE_MIN_POINTS = 8     # fewer matched samples: no texture axis
 _TEXTURE_SEARCH = 0.35      # disparities searched: the centroid's depth x (1 -+ this)
 _TEXTURE_DISP_SIGMA_PX = 0.1  # floor of a sample's disparity noise, pixels
 _TEXTURE_MODEL_SIGMA_DEG = 0.5  # the surface line's own departure from the axis (a pole's taper, its shading)
+_TEXTURE_RADIUS_SIGMA_M = 0.005  # the radius that puts the axis behind the texture's surface line
+
+
+class TextureAxis(NamedTuple):
+    """What :func:`texture_axis` measures."""
+
+    direction: np.ndarray      #: (3,) unit, up, in the left axis plane
+    sigma: float               #: its tilt's standard deviation in that plane, radians
+    n_points: int              #: surface points used
+    plane_normal: np.ndarray   #: (3,) unit normal of the left axis plane
+    line_point: np.ndarray     #: (3,) the fitted surface line's centre (the points' mean), metres
+    line_point_sigma: float    #: its standard deviation across the line, metres
 
 
 def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarray, rig: StereoRig,
-                 depth_m: float) -> tuple[np.ndarray, float, int, np.ndarray] | None:
+                 depth_m: float) -> "TextureAxis | None":
     """The pole's 3D direction from its surface texture: points along the image axis matched in the right image.
 
     The silhouettes fix the plane through the left camera and the pole's image axis precisely, but the
@@ -953,10 +1015,10 @@ def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarr
         depth_m: the pole's depth at its centroid (from the silhouettes), metres.
 
     Returns:
-        ``(direction (3,), sigma_rad, n_points, plane_normal (3,))``: the unit direction (up, negative y)
-        projected into the left axis plane, the standard deviation of its tilt in that plane (from the
+        a :class:`TextureAxis`: the unit direction (up, negative y) projected into the left axis plane, the standard deviation of its tilt in that plane (from the
         fit's residuals, at least that of ``_TEXTURE_DISP_SIGMA_PX`` per point, combined with the
-        model's own ``_TEXTURE_MODEL_SIGMA_DEG``), the points used, the plane's unit normal; ``None`` with fewer than
+        model's own ``_TEXTURE_MODEL_SIGMA_DEG``), the points used, the plane's unit normal, the
+        surface line's centre and its standard deviation; ``None`` with fewer than
         ``_TEXTURE_MIN_POINTS`` matches, a mask too short or no left plane.
     """
     from polenet.stereo import triangulate
@@ -1075,7 +1137,7 @@ def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarr
     s_res = math.sqrt(float(np.sum(res ** 2)) / dof)
     s_floor = float(c[2]) ** 2 * _TEXTURE_DISP_SIGMA_PX / (rig.focal_px * rig.baseline)
     sigma = math.hypot(max(s_res, s_floor) / math.sqrt(sxx), math.radians(_TEXTURE_MODEL_SIGMA_DEG))
-    return dp, float(sigma), int(keep.sum()), m
+    return TextureAxis(dp, float(sigma), int(keep.sum()), m, c, max(s_res, s_floor))
 
 
 def _grey_crop(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
@@ -1106,7 +1168,7 @@ def fuse_texture_axis(axis: np.ndarray, axis_cov: np.ndarray | None, texture: tu
     Returns:
         ``(axis (3,), axis_cov (3, 3), how)``, ``how`` one of ``"fused"``, ``"texture"``, ``"silhouettes"``.
     """
-    d_t, s_t, _, mn = texture
+    d_t, s_t, mn = texture.direction, texture.sigma, texture.plane_normal
     a = np.asarray(axis, np.float64)
     e1 = a - (a @ mn) * mn
     if np.linalg.norm(e1) < 1e-6:

@@ -287,9 +287,14 @@ def test_texture_corrects_the_tilt_of_a_ragged_silhouette(rig):
     good = measure_pole(left, right, sc.left_bgr, sc.right_bgr, rig, PoleSpec())
     assert angle(bad.axis) > 5.0
     assert angle(good.axis) < 1.0 and good.extra["axis_tilt"] in ("fused", "texture")
-    np.testing.assert_allclose(good.position, bad.position)          # the tilt alone moves
+    # the point: on the silhouettes' axis, moved along the centroid's ray towards the texture's (fused)
+    assert good.extra["position_depth"] in ("fused", "texture", "silhouettes")
+    p_true, _ = _truth_at_centroid(rig, pole, left.centroid)
+    bound = p_true[2] ** 2 * 0.25 / (rig.focal_px * rig.baseline)
+    assert np.linalg.norm(good.position - p_true) < bound
+    assert np.linalg.norm(good.position - p_true) <= np.linalg.norm(bad.position - p_true) + 0.2 * bound
     tx = texture_axis(left, to_gray_u8(sc.left_bgr), to_gray_u8(sc.right_bgr), rig, float(good.position[2]))
-    d, sigma, n, normal = tx
+    d, sigma, n, normal = tx.direction, tx.sigma, tx.n_points, tx.plane_normal
     assert n >= 12 and 0 < math.degrees(sigma) < 2.0 and abs(float(d @ normal)) < 1e-9 and d[1] < 0
     # a flat, textureless pole gives no texture axis (and the silhouettes' tilt stays)
     flat_l, flat_r = sc.left_bgr.copy(), sc.right_bgr.copy()
@@ -298,3 +303,36 @@ def test_texture_corrects_the_tilt_of_a_ragged_silhouette(rig):
     assert texture_axis(left, to_gray_u8(flat_l), to_gray_u8(flat_r), rig, float(good.position[2])) is None
     m = measure_pole(left, describe_segment(sc.right_pole), flat_l, flat_r, rig, PoleSpec())
     assert m.extra["axis_tilt"].startswith("silhouettes")
+
+
+def test_fuse_texture_position_along_the_centroid_ray(rig):
+    """A vertical pole of radius 0.12 m on the left centroid's ray at Z = 5: the texture's surface line at
+    Z = 4.88 puts the axis at 5.00. The silhouettes' point 0.3 m too near with a tight covariance gives
+    way to the texture (inconsistent, texture more certain); 2 cm off with a loose one is averaged."""
+    from polenet.runtime.pole import TextureAxis, _undistort, fuse_texture_position
+
+    w, h = rig.image_size
+    mask = np.zeros((h, w), bool)
+    mask[40:460, 370:400] = True
+    seg = describe_segment(mask)
+    ray = np.r_[_undistort(seg.centroid[None], rig.K1, rig.D1)[0], 1.0]
+    ray /= np.linalg.norm(ray)
+    axis_pt = ray * (5.0 / ray[2])
+    up = np.array([0.0, -1.0, 0.0])
+    sin = math.sqrt(1 - float(ray @ up) ** 2)
+    front = axis_pt - 0.12 / sin * ray                              # where the ray meets the surface
+    tx = TextureAxis(direction=up, sigma=0.01, n_points=30, plane_normal=np.array([1.0, 0.0, 0.0]),
+                     line_point=front + 0.7 * up, line_point_sigma=0.004)
+    near = axis_pt - 0.3 * ray
+    p, cov, how = fuse_texture_position(near, np.eye(3) * 0.01 ** 2, tx, seg, rig, 0.12)
+    assert how == "texture" and np.linalg.norm(p - axis_pt) < 1e-6
+    assert math.sqrt(float(ray @ cov @ ray)) == pytest.approx(math.hypot(0.004, 0.005), rel=1e-6)
+    off = axis_pt + 0.02 * ray
+    p, cov, how = fuse_texture_position(off, np.eye(3) * 0.03 ** 2, tx, seg, rig, 0.12)
+    s_t2 = 0.004 ** 2 + 0.005 ** 2
+    w_exp = 0.03 ** 2 / (0.03 ** 2 + s_t2)
+    assert how == "fused" and np.linalg.norm(p - (off - w_exp * 0.02 * ray)) < 1e-9
+    assert np.all(np.linalg.eigvalsh(cov) >= -1e-15) and float(ray @ cov @ ray) < 0.03 ** 2
+    # a silhouettes' point more certain than the texture's, and far from it: kept
+    p, cov2, how = fuse_texture_position(near, np.eye(3) * 0.001 ** 2, tx, seg, rig, 0.12)
+    assert how == "silhouettes" and np.allclose(p, near)
