@@ -597,8 +597,8 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
             # against the position along the arm, fitted robustly over all matched holes (a median offset
             # would keep only the one or two holes nearest the median of a drifting row), with its
             # standard error from the fit's own residuals (the holes' actual disparity noise, often well
-            # under the 0.25 px of the bound), tells: a slope over 3 standard errors and over tan(3
-            # degrees) (the screw direction's tolerance) rejects the model
+            # under the 0.25 px of the bound), tells: a slope over 3 standard errors that would move the
+            # outermost stereo hole by more than _MAX_MODEL_DRIFT_M rejects the model
             tilted = False
             sg = (xs - xs.mean(0)) @ model[1]
             fit = _offset_slope(sg, ci, si)
