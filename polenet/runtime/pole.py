@@ -807,7 +807,9 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
     (``alternative``: holes inside the silhouette bridged or not), the other combinations are measured
     too and the first that passes the gate is returned. With ``texture`` (and both images) the axis'
     tilt towards the cameras is then re-measured from the pole's surface texture
-    (:func:`texture_axis`, :func:`fuse_texture_axis`; ``extra["axis_tilt"]`` says how it was set).
+    (:func:`texture_axis`, :func:`fuse_texture_axis`; ``extra["axis_tilt"]`` says how it was set), and
+    with ``texture_position`` also the axis point's depth along the left centroid's ray
+    (:func:`fuse_texture_position`; ``extra["position_depth"]``).
     """
     m = _measure_pole_gated(left_seg, right_seg, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
     if (texture and m.measured and m.axis is not None and right_seg is not None and left_bgr is not None
@@ -835,7 +837,7 @@ def fuse_texture_position(position: np.ndarray, position_cov: np.ndarray | None,
     The texture's surface line meets the ray through the left centroid (on the pole's image axis) at
     the pole's front surface; the axis lies ``r / sin(angle between ray and line)`` behind it (``r`` the
     silhouettes' radius). Along that ray the two depths are averaged by inverse variance (the
-    silhouettes' from ``position_cov``; the texture's, its line's centre sigma and 5 mm for the radius)
+    silhouettes' from ``position_cov``; the texture's, its line's per-point residual and 5 mm for the radius)
     where they agree within 3 combined sigmas; else the more certain one is kept. A ragged mask edge
     moves the silhouettes' point along the ray by decimetres (a 1280x720 rig, docs/geometry.md), the
     texture's by its matching noise.
@@ -991,7 +993,8 @@ class TextureAxis(NamedTuple):
     n_points: int              #: surface points used
     plane_normal: np.ndarray   #: (3,) unit normal of the left axis plane
     line_point: np.ndarray     #: (3,) the fitted surface line's centre (the points' mean), metres
-    line_point_sigma: float    #: its standard deviation across the line, metres
+    line_point_sigma: float    #: the points' residual about the line (at least the disparity floor's), metres;
+    #: not divided by their number (overlapping windows: correlated errors)
 
 
 def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarray, rig: StereoRig,
