@@ -130,7 +130,7 @@ def test_threshold_overrides_the_models_own(stereo_dataset, tmp_path):
     doc = json.loads((out / "report.json").read_text())
     strict, peer = doc["models"]
     assert own["detection"]["tp"] >= 1 and own["model_info"]["threshold"] < 1.0
-    assert own["model_info"]["verify_threshold"] == pytest.approx(0.6)      # the shipped stereo's
+    assert own["model_info"]["verify_threshold"] == pytest.approx(own["model_info"]["threshold"])  # off
     assert strict["model_info"]["threshold"] == 1.0 and strict["model_info"]["verify_threshold"] == 1.0
     assert strict["detection"]["tp"] == 0 and strict["detection"]["fn"] == strict["labelled_poles"]
     assert peer["detection"]["tp"] == 2

@@ -15,7 +15,7 @@ import pytest
 from polenet import Detector, StereoRig
 from polenet.cli.main import main
 from polenet.runtime.demo import write_demo_pair
-from polenet.runtime.model import SHIPPED_MODELS
+from polenet.runtime.model import SHIPPED_MODELS, OnnxModel
 
 
 @pytest.fixture(scope="module")
@@ -211,9 +211,15 @@ def test_stereo_verification_admits_a_low_scoring_pole(demo):
     measurement confirms it (paired, measured, diameter in the spec, both cameras' radii agree)."""
     rig = StereoRig.load(demo / "calib.yaml")
     left, right = cv2.imread(str(demo / "left.png")), cv2.imread(str(demo / "right.png"))
-    assert Detector.load("stereo", rig=rig).verify_threshold == pytest.approx(0.6)  # the shipped file's
-    assert Detector.load("stereo-fast", rig=rig).verify_threshold == Detector.load("stereo-fast").threshold  # off
-    # a threshold of one's own is the whole operating point: the stored verification is off with it
+    for name in ("stereo", "stereo-fast"):  # off in the shipped files (INTERFACE.md lists no pole under the threshold)
+        det = Detector.load(name, rig=rig)
+        assert det.verify_threshold == det.threshold
+    # a model that stores one uses it at its own threshold; a threshold of one's own is the whole
+    # operating point, and the stored verification is off with it
+    model = OnnxModel.load("stereo")
+    model.metadata = {**model.metadata, "verify_threshold": 0.6}  # this instance only
+    assert Detector(model, rig=rig).verify_threshold == pytest.approx(0.6)
+    assert Detector(model, rig=rig, threshold=0.9).verify_threshold == pytest.approx(0.9)
     strict = Detector.load("stereo", rig=rig, threshold=0.999)
     assert strict.verify_threshold == 0.999
     assert not strict.detect(left, right).poles
