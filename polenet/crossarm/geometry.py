@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from polenet.crossarm.detect import Arm2D, find_arm_2d
-from polenet.runtime.pole import PoleMeasurement, PoleSegment2D
+from polenet.runtime.pole import PoleMeasurement, PoleSegment2D, image_line_plane
 from polenet.spec import PoleSpec
 from polenet.stereo import match_points, triangulate
 from polenet.stereo.rig import StereoRig
@@ -391,9 +391,10 @@ def _radius_at(seg: PoleSegment2D, point: np.ndarray, rig: StereoRig) -> float |
         us = np.array([edge.u_at(v) for v in vs])
         if not np.all(np.isfinite(us)):
             return None
-        r = _left_rays(np.c_[us, vs], rig)
-        m = np.cross(r[0], r[1])
-        dists.append(abs(float(m @ point)) / float(np.linalg.norm(m)))
+        m = image_line_plane(np.array([us[0], vs[0]]), np.array([us[1], vs[1]]), rig.K1, rig.D1)
+        if m is None:
+            return None
+        dists.append(abs(float(m @ point)))
     return float(np.mean(dists))
 
 
@@ -434,9 +435,9 @@ def face_model_holes(holes_left: np.ndarray, band_direction: np.ndarray, seg: Po
         dh = np.linalg.svd(c0, full_matrices=False)[2][0]
         if float(np.ptp(c0 @ dh)) > 20.0:
             d = dh if dh @ d >= 0 else -dh
-    rays2 = _left_rays(np.stack([mid - 10.0 * d, mid + 10.0 * d]), rig)
-    m = np.cross(rays2[0], rays2[1])
-    m /= np.linalg.norm(m)
+    m = image_line_plane(mid - 10.0 * d, mid + 10.0 * d, rig.K1, rig.D1)
+    if m is None:
+        return None
     n = m - (m @ up) * up
     if abs(m @ up) < 1e-3:
         return None
@@ -804,9 +805,9 @@ def pole_axis_from_arm(seg: PoleSegment2D, arm_axis: np.ndarray, rig: StereoRig,
         c, s_ = math.cos(theta), math.sin(theta)
         a = seg.axis_direction
         a2 = np.array([c * a[0] - s_ * a[1], s_ * a[0] + c * a[1]])
-        r = _left_rays(np.stack([seg.axis_point, seg.axis_point + 50.0 * a2]), rig)
-        m = np.cross(r[0], r[1])
-        m /= np.linalg.norm(m)
+        m = image_line_plane(seg.axis_point, seg.axis_point + 50.0 * a2, rig.K1, rig.D1)
+        if m is None:
+            return None
         u = np.cross(m, d)
         nu = float(np.linalg.norm(u))
         if nu < 0.01:

@@ -491,6 +491,15 @@ def _undistort(uv: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
     return cv2.undistortPoints(uv, K, D, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
 
 
+def image_line_plane(p0: np.ndarray, p1: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray | None:
+    """Unit normal of the plane through a camera's centre and the image line through pixels ``p0``, ``p1``
+    (undistorted first), or ``None`` when the two rays are parallel."""
+    r = np.c_[_undistort(np.stack([p0, p1]), K, D), np.ones(2)]
+    m = np.cross(r[0], r[1])
+    norm = float(np.linalg.norm(m))
+    return m / norm if norm >= 1e-12 else None
+
+
 def _normalised_line(edge: EdgeLine, K: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Refit an edge in normalised coordinates: (line (3,) with |(a,b)| = 1, end points (2, 2))."""
     pts = _undistort(edge.points, K, D)
@@ -814,7 +823,8 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
     m = _measure_pole_gated(left_seg, right_seg, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
     if (texture and m.measured and m.axis is not None and right_seg is not None and left_bgr is not None
             and right_bgr is not None and m.position is not None):
-        tx = texture_axis(m.left if m.left is not None else left_seg, left_bgr, right_bgr, rig, float(m.position[2]))
+        seg = m.left if m.left is not None else left_seg
+        tx = texture_axis(seg, left_bgr, right_bgr, rig, float(m.position[2]))
         if tx is None:
             m.extra["axis_tilt"] = "silhouettes (no texture axis: too few matches)"
         else:
@@ -824,8 +834,7 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
             m.extra["axis_texture_sigma_deg"] = math.degrees(tx.sigma)
             if texture_position and m.diameter is not None:
                 m.position, m.position_cov, m.extra["position_depth"] = fuse_texture_position(
-                    m.position, m.position_cov, tx, m.left if m.left is not None else left_seg, rig,
-                    0.5 * float(m.diameter))
+                    m.position, m.position_cov, tx, seg, rig, 0.5 * float(m.diameter))
     return m
 
 
@@ -997,7 +1006,7 @@ class TextureAxis(NamedTuple):
     #: not divided by their number (overlapping windows: correlated errors)
 
 
-def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarray, rig: StereoRig,
+def texture_axis(seg: PoleSegment2D, left_image: np.ndarray, right_image: np.ndarray, rig: StereoRig,
                  depth_m: float) -> "TextureAxis | None":
     """The pole's 3D direction from its surface texture: points along the image axis matched in the right image.
 
@@ -1012,7 +1021,7 @@ def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarr
 
     Args:
         seg: the left segment (``axis_point``, ``axis_direction``, ``mask``, edge widths).
-        left_gray, right_gray: (H, W) uint8 grey images, or the BGR images (uint8/uint16): only the
+        left_image, right_image: (H, W) uint8 grey images, or the BGR images (uint8/uint16): only the
             crops the samples read are made grey.
         rig: the stereo rig.
         depth_m: the pole's depth at its centroid (from the silhouettes), metres.
@@ -1075,8 +1084,8 @@ def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarr
     px = (uv[idx, 0, None, None] + dx[None]).astype(np.float32).reshape(-1, dx.shape[1])
     py = (uv[idx, 1, None, None] + dy[None]).astype(np.float32).reshape(-1, dx.shape[1])
     # only the crops that the samples read are made grey (the images may be BGR)
-    r_crop, (rx0, ry0) = _grey_crop(right_gray, mx, my)
-    l_crop, (lx0, ly0) = _grey_crop(left_gray, px, py)
+    r_crop, (rx0, ry0) = _grey_crop(right_image, mx, my)
+    l_crop, (lx0, ly0) = _grey_crop(left_image, px, py)
     strips = cv2.remap(r_crop, (mx - rx0).reshape(-1, n_cols).astype(np.float32),
                        (my - ry0).reshape(-1, n_cols).astype(np.float32), cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE).reshape(len(idx), k_h, n_cols)
@@ -1124,11 +1133,9 @@ def texture_axis(seg: PoleSegment2D, left_gray: np.ndarray, right_gray: np.ndarr
     if sxx < 1e-4:
         return None
     # the left plane of the image axis
-    r2 = np.c_[_undistort(np.stack([ap, ap + 50.0 * ad]), rig.K1, rig.D1), np.ones(2)]
-    m = np.cross(r2[0], r2[1])
-    if np.linalg.norm(m) < 1e-12:
+    m = image_line_plane(ap, ap + 50.0 * ad, rig.K1, rig.D1)
+    if m is None:
         return None
-    m /= np.linalg.norm(m)
     dp = d - (d @ m) * m
     if np.linalg.norm(dp) < 0.5:
         return None
@@ -1157,19 +1164,20 @@ def _grey_crop(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> tuple[np.nd
     return np.ascontiguousarray(grey), (x0, y0)
 
 
-def fuse_texture_axis(axis: np.ndarray, axis_cov: np.ndarray | None, texture: tuple, prefer_texture: bool = True,
-                      fuse: bool = True) -> tuple[np.ndarray, np.ndarray, str]:
+def fuse_texture_axis(axis: np.ndarray, axis_cov: np.ndarray | None, texture: TextureAxis
+                      ) -> tuple[np.ndarray, np.ndarray, str]:
     """The silhouettes' axis and the texture's (:func:`texture_axis`) combined inside the left axis plane.
 
     Both lie in the plane through the left camera and the pole's image axis; what differs is the tilt
     inside it. With ``e1`` the silhouettes' axis in the plane and ``e2`` the plane's direction across
     it, the texture's tilt ``theta_t`` (sigma ``sigma_t``) and the silhouettes' (0, sigma ``sqrt(e2' C
     e2)`` from ``axis_cov``) are averaged by inverse variance where they agree within 3 combined sigmas;
-    where they do not, the texture's is taken (``prefer_texture``; the silhouettes' tilt fails by tens of
-    degrees with a ragged mask edge while its covariance, made from the edges' scatter, says a few).
+    where they do not, the texture's is taken (the silhouettes' tilt fails by tens of degrees with a
+    ragged mask edge while its covariance, made from the edges' scatter, says a few).
 
     Returns:
-        ``(axis (3,), axis_cov (3, 3), how)``, ``how`` one of ``"fused"``, ``"texture"``, ``"silhouettes"``.
+        ``(axis (3,), axis_cov (3, 3), how)``, ``how`` one of ``"fused"``, ``"texture"``, ``"silhouettes"``
+        (the silhouettes' axis lies along the plane's normal: no tilt to combine).
     """
     d_t, s_t, mn = texture.direction, texture.sigma, texture.plane_normal
     a = np.asarray(axis, np.float64)
@@ -1188,13 +1196,9 @@ def fuse_texture_axis(axis: np.ndarray, axis_cov: np.ndarray | None, texture: tu
         s_perp2 = max(float(mn @ C @ mn), 0.0)
     s_t2 = max(s_t, 1e-6) ** 2
     if math.isfinite(s_p2) and abs(theta_t) <= 3.0 * math.sqrt(s_p2 + s_t2):
-        if not fuse:
-            return a, axis_cov, "silhouettes (texture agrees)"
         theta, var, how = theta_t * s_p2 / (s_p2 + s_t2), s_p2 * s_t2 / (s_p2 + s_t2), "fused"
-    elif prefer_texture or not math.isfinite(s_p2) or s_t2 < s_p2:
-        theta, var, how = theta_t, s_t2, "texture"
     else:
-        return a, axis_cov, "silhouettes"
+        theta, var, how = theta_t, s_t2, "texture"
     new = math.cos(theta) * e1 + math.sin(theta) * e2
     new /= np.linalg.norm(new)
     if new[1] > 0:
