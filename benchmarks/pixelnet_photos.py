@@ -18,13 +18,20 @@ ap.add_argument("--max-side", type=int, default=320); ap.add_argument("--steps",
 ap.add_argument("--dil", default="1,2,4,8,16"); ap.add_argument("--lr", type=float, default=0.01); ap.add_argument("--stride", type=int, default=2)
 ap.add_argument("--balance", type=float, default=0.5, help="weight share of pole pixels")
 ap.add_argument("--dice", type=float, default=0.0, help="weight of the soft Dice term (train.module.pixel_loss)")
-a = ap.parse_args(); torch.manual_seed(0); torch.set_num_threads(1)
+ap.add_argument("--arch", default="dilated", choices=("dilated", "unet")); ap.add_argument("--widths", default="16,32,48,64")
+ap.add_argument("--load", help="skip training: a saved state_dict (--save) or a training checkpoint's PixelNet")
+ap.add_argument("--no-norm", action="store_true"); ap.add_argument("--threads", type=int, default=1); ap.add_argument("--save", help="write the trained PixelNet's state_dict here")
+a = ap.parse_args(); torch.manual_seed(0); torch.set_num_threads(a.threads)
 dm = PoleDataModule(data=a.train, max_side=a.max_side, crop_width=None, batch_size=8, val_fraction=0.0001, seed=0); dm.setup("fit")
 vm = PoleDataModule(data=a.valid, max_side=a.max_side, crop_width=None, batch_size=8, val_fraction=0.0001, seed=0); vm.setup("fit")
-net = PixelNet(a.channels, tuple(int(x) for x in a.dil.split(",")), a.stride)
+net = PixelNet(a.channels, tuple(int(x) for x in a.dil.split(",")), a.stride, arch=a.arch, widths=tuple(int(x) for x in a.widths.split(",")), norm=not a.no_norm)
 opt = torch.optim.Adam(net.parameters(), lr=a.lr)
 sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=a.lr, total_steps=a.steps, pct_start=0.1)
 step = 0; t0 = time.time()
+if a.load:
+    sd = torch.load(a.load, map_location="cpu", weights_only=False); sd = sd.get("state_dict", sd)
+    pre = "net.pixelnet."; sd = {k[len(pre):]: v for k, v in sd.items() if k.startswith(pre)} or sd
+    net.load_state_dict(sd); a.steps = 0
 while step < a.steps:
     for b in dm.train_dataloader():
         logit = net(b["image"]); t, v = b["pole_mask"], b["valid"]
@@ -42,4 +49,26 @@ with torch.no_grad():
     for thr in (0, 1, 2, 3):
         p = lg > thr; tp = (p & ts).sum().item(); fp = (p & ~ts).sum().item(); fn = (~p & ts).sum().item()
         res[thr] = "IoU %.3f P %.3f R %.3f" % (tp / max(tp + fp + fn, 1), tp / max(tp + fp, 1), tp / max(tp + fn, 1))
-print(f"ch {a.channels} dil {a.dil} stride {a.stride} steps {a.steps} bal {a.balance} dice {a.dice}: {res} ({time.time()-t0:.0f}s)")
+    # box bound: the fraction of labelled poles that some connected component of (logit > thr) covers
+    # at box IoU >= 0.5 (no classifier can find the others; benchmarks/photos_box_bound.py for a model)
+    import cv2
+    def boxes(lab, n):
+        return [(xs.min(), ys.min(), xs.max() + 1, ys.max() + 1) for k in range(1, n + 1)
+                for ys, xs in [np.nonzero(lab == k)] if len(xs)]
+    def iou(a, b):
+        iw, ih = min(a[2], b[2]) - max(a[0], b[0]), min(a[3], b[3]) - max(a[1], b[1])
+        i = max(iw, 0) * max(ih, 0); return i / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - i)
+    cover = {thr: [0, 0] for thr in (0, 1, 2)}
+    for b in list(vm.train_dataloader()):
+        l = net(b["image"])
+        for k in range(len(l)):
+            inst = b["instances"][k, 0].numpy(); gt = boxes(inst, int(inst.max()))
+            for thr in cover:
+                m = ((l[k, 0] > thr) & (b["valid"][k, 0] > 0)).numpy().astype(np.uint8)
+                n, lab = cv2.connectedComponents(m, connectivity=8)
+                pb = [bb for bb in boxes(lab, n - 1) if (bb[2] - bb[0]) * (bb[3] - bb[1]) >= 4]
+                cover[thr][0] += sum(any(iou(g, q) >= 0.5 for q in pb) for g in gt); cover[thr][1] += len(gt)
+    for thr, (c, n) in cover.items():
+        res[thr] += " boxes %.3f" % (c / max(n, 1))
+if a.save: torch.save(net.state_dict(), a.save)
+print(f"arch {a.arch} widths {a.widths} norm {not a.no_norm} ch {a.channels} dil {a.dil} stride {a.stride} steps {a.steps} bal {a.balance} dice {a.dice}: {res} ({time.time()-t0:.0f}s)")

@@ -143,9 +143,10 @@ def export_model(perception: PolePerception, out_path: str | os.PathLike, metada
     # batch 2 in the example: torch.export specialises sizes 0 and 1
     example = (torch.rand(2, 64, 96, 3) * 255, torch.tensor([255.0]),
                torch.zeros(4, N_FEATURES + perception.pixel_score))
+    side = perception.pixelnet.min_side() if perception.pixelnet is not None else 8
     dynamic = {
-        "image": {0: torch.export.Dim("batch", min=1, max=64), 1: torch.export.Dim("height", min=8, max=8192),
-                  2: torch.export.Dim("width", min=8, max=8192)},
+        "image": {0: torch.export.Dim("batch", min=1, max=64), 1: torch.export.Dim("height", min=side, max=8192),
+                  2: torch.export.Dim("width", min=side, max=8192)},
         "white_level": None,
         "features": {0: torch.export.Dim("n_segments", min=0, max=1 << 20)},
     }

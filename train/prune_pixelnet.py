@@ -63,6 +63,8 @@ def prune_pixelnet(checkpoint: str, data: str, channels: int, out: str, images: 
     net, _ = load_perception(checkpoint)
     if net.pixelnet is None:
         raise InputError(checkpoint, "the model has no PixelNet to prune")
+    if net.pixelnet.arch != "dilated":
+        raise InputError(checkpoint, f"only the dilated PixelNet can be pruned, this one is a {net.pixelnet.arch!r}")
     if not 1 <= channels <= net.pixelnet.channels:
         raise InputError(checkpoint, f"--channels must be in [1, {net.pixelnet.channels}], got {channels}")
     dm = PoleDataModule(data=data, max_side=ckpt.get("polenet", {}).get("max_side"), crop_width=None, batch_size=1,

@@ -14,6 +14,53 @@ from torch import nn
 __all__ = ["pixel_features", "PixelNet"]
 
 
+def _down(x: torch.Tensor) -> torch.Tensor:
+    """2x2 average pooling to ``ceil(H / 2)`` cells: replicate-pad by one, then floor-mode pooling (no
+    ceil_mode size guards, which torch.export refuses for dynamic odd sizes)."""
+    return nn.functional.avg_pool2d(nn.functional.pad(x, (0, 1, 0, 1), mode="replicate"), 2, 2)
+
+
+def _block(cin: int, cout: int, norm: bool) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for c in (cin, cout):
+        layers.append(nn.Conv2d(c, cout, 3, padding=1, bias=not norm))
+        if norm:  # batch norm: folded into the convolution's weights in the exported (eval) graph
+            layers.append(nn.BatchNorm2d(cout))
+        layers.append(nn.ReLU(inplace=False))
+    return nn.Sequential(*layers)
+
+
+class _UNet(nn.Module):
+    """A small U-Net (Ronneberger et al. 2015): two 3x3 convolutions per level, average-pool down,
+    bilinear up to the skip's size (so any image size works, odd ones included), concatenation.
+    Four levels of ``widths`` (16, 32, 48, 64) see about 140 px around a pixel at the network's scale
+    against the dilated network's 63: enough to tell a pole from a lamp post's or a wall's grey by
+    its shape and surroundings."""
+
+    def __init__(self, cin: int, widths: tuple[int, ...], norm: bool = True):
+        super().__init__()
+        self.down = nn.ModuleList()
+        c = cin
+        for w in widths:
+            self.down.append(_block(c, w, norm))
+            c = w
+        self.up = nn.ModuleList(_block(widths[i + 1] + widths[i], widths[i], norm)
+                                for i in reversed(range(len(widths) - 1)))
+        self.head = nn.Conv2d(widths[0], 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skips = []
+        for i, block in enumerate(self.down):
+            if i:
+                x = _down(x)
+            x = block(x)
+            skips.append(x)
+        for block, skip in zip(self.up, reversed(skips[:-1])):
+            x = nn.functional.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = block(torch.cat([x, skip], dim=1))
+        return self.head(x)
+
+
 def pixel_features(image: torch.Tensor) -> torch.Tensor:
     """Input channels of :class:`PixelNet`: RGB centred, and the grey image's x/y gradients.
 
@@ -47,27 +94,49 @@ class PixelNet(nn.Module):
     """
 
     def __init__(self, channels: int = 12, dilations: tuple[int, ...] = (1, 2, 4, 8, 16), stride: int = 2,
-                 threshold: float = 0.0):
+                 threshold: float = 0.0, arch: str = "dilated", widths: tuple[int, ...] = (16, 32, 48, 64),
+                 norm: bool = True):
         super().__init__()
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")
+        if arch not in ("dilated", "unet"):
+            raise ValueError(f"pixelnet arch must be 'dilated' or 'unet', got {arch!r}")
         self.stride = int(stride)
         self.dilations = tuple(int(d) for d in dilations)
         self.channels = int(channels)
         self.threshold = float(threshold)
-        layers: list[nn.Module] = []
-        cin = 5
-        for d in self.dilations:
-            layers += [nn.Conv2d(cin, channels, 3, padding=d, dilation=d), nn.ReLU(inplace=False)]
-            cin = channels
-        layers.append(nn.Conv2d(cin, 1, 1))
-        self.body = nn.Sequential(*layers)
+        self.arch = arch
+        self.widths = tuple(int(w) for w in widths)
+        self.norm = bool(norm)
+        if arch == "unet":
+            if len(self.widths) < 2 or min(self.widths) < 1:
+                raise ValueError(f"pixelnet unet widths must be >= 2 positive ints, got {widths!r}")
+            self.body = _UNet(5, self.widths, self.norm)
+            head = self.body.head
+        else:
+            layers: list[nn.Module] = []
+            cin = 5
+            for d in self.dilations:
+                layers += [nn.Conv2d(cin, channels, 3, padding=d, dilation=d), nn.ReLU(inplace=False)]
+                cin = channels
+            layers.append(nn.Conv2d(cin, 1, 1))
+            self.body = nn.Sequential(*layers)
+            head = self.body[-1]
         with torch.no_grad():  # start unsure everywhere, slightly below 0.5
-            self.body[-1].bias.fill_(-1.0)
+            head.bias.fill_(-1.0)
+
+    def min_side(self) -> int:
+        """The smallest image side the network is exported for: its coarsest level keeps >= 2 cells
+        (torch.export specialises sizes of 1)."""
+        levels = len(self.widths) - 1 if self.arch == "unet" else 0
+        return max(8, self.stride * 2 ** levels + 1)
 
     def config(self) -> dict:
-        return {"channels": self.channels, "dilations": list(self.dilations), "stride": self.stride,
-                "threshold": self.threshold}
+        cfg = {"channels": self.channels, "dilations": list(self.dilations), "stride": self.stride,
+               "threshold": self.threshold}
+        if self.arch != "dilated":  # the dilated network's config stays as older files have it
+            cfg.update(arch=self.arch, widths=list(self.widths), norm=self.norm)
+        return cfg
 
     def probability(self, logit: torch.Tensor, hard: bool = False) -> torch.Tensor:
         """Pole probability from :meth:`forward`'s logits: ``logit > threshold`` (hard, 0/1) or

@@ -174,3 +174,63 @@ def test_runtime_refuses_a_pixel_score_model_without_pole_prob(pixel_score_onnx,
     onnx.save(model, str(cut))
     with pytest.raises(InputError, match="pixel_score feature but has no pole_prob output"):
         OnnxModel.load(cut)
+
+
+# -- the U-Net variant (arch "unet") --------------------------------------------------------------
+UNET = {"arch": "unet", "widths": [4, 6, 8], "stride": 2}
+
+
+def test_unet_shapes_odd_sizes_and_config_round_trip():
+    net = PixelNet(**UNET)
+    for h, w in ((32, 48), (33, 47), (17, 9)):
+        assert net(torch.rand(2, 3, h, w)).shape == (2, 1, h, w)
+    again = PolePerception.from_config({"pixelnet": net.config()}).pixelnet
+    assert again.arch == "unet" and again.widths == (4, 6, 8)
+    assert "arch" not in PixelNet(**PIXELNET).config()  # older files' config unchanged
+    with pytest.raises(ValueError, match="arch"):
+        PixelNet(arch="resnet")
+    with pytest.raises(ValueError, match="widths"):
+        PixelNet(arch="unet", widths=[8])
+
+
+def test_unet_gradcheck_float64():
+    torch.manual_seed(0)
+    net = PixelNet(**UNET).double()
+    x = torch.rand(1, 3, 11, 13, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: net(t), (x,), eps=1e-6, atol=1e-5)
+
+
+def test_unet_sees_farther_than_the_dilated_net():
+    # which input pixels the centre's logit depends on (its gradient's support), with weights that
+    # keep every ReLU alive: the U-Net's coarse levels reach the whole 129 px image, the two-layer
+    # dilated net only its receptive field (1 + 2 * (1 + 2) = 7 cells at stride 2: 14 px)
+    def support(cfg):
+        torch.manual_seed(0)
+        net = PixelNet(**cfg).eval()  # eval: batch norm is a per-pixel affine map, as exported
+        for m in net.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                torch.nn.init.normal_(m.weight, std=0.3)
+            if isinstance(m, (torch.nn.Conv2d, torch.nn.BatchNorm2d)) and m.bias is not None:
+                torch.nn.init.constant_(m.bias, 0.1)
+        x = torch.rand(1, 3, 129, 129, requires_grad=True)
+        net(x)[0, 0, 64, 64].backward()
+        rows = torch.nonzero(x.grad.abs().sum((0, 1)).sum(1))
+        return int(rows.max() - rows.min() + 1)
+
+    assert support(dict(UNET, widths=[4, 4, 4, 4])) == 129
+    assert support(PIXELNET) <= 16
+
+
+def test_onnx_parity_with_unet_front_end(tmp_path):
+    pytest.importorskip("onnx")
+    from polenet.export.onnx_export import export_model
+    from polenet.export.parity import parity_report
+
+    skdata = pytest.importorskip("skimage.data")
+    torch.manual_seed(0)
+    net = PolePerception.from_config({"pixelnet": UNET}).eval()
+    path = export_model(net, tmp_path / "m.onnx")
+    img = np.ascontiguousarray(skdata.astronaut()[::4, ::4, ::-1])[:127, :125]  # real photo, BGR, odd size
+    report = parity_report(net, path, images=[img])
+    assert report["segment_mask"] <= report["pixels"] * 1e-3, report
+    assert report["scores_max_abs_diff"] < 1e-4
