@@ -18,6 +18,7 @@ import numpy as np
 from polenet.errors import InputError
 from polenet.imageio import as_bgr, white_level
 from polenet.runtime.features import run_perception, score_segments
+from polenet.runtime.fusion import VERIFY_RADIUS_AGREEMENT, StereoFusion, candidate_features
 from polenet.runtime.merge import merge_collinear
 from polenet.runtime.model import OnnxModel
 from polenet.runtime.result import (Candidate, CrossarmDetection, DetectionResult, HoleDetection,
@@ -65,8 +66,6 @@ def _upsample_labels(labels: np.ndarray, stats: np.ndarray, size: tuple[int, int
     return big, out
 
 
-#: a low-scoring stereo candidate is verified when its two cameras' radii agree within this fraction
-VERIFY_RADIUS_AGREEMENT = 0.10
 PARTNER_FRACTION = 0.6   # right partners down to this fraction of the threshold (see Detector)
 
 
@@ -97,11 +96,17 @@ class Detector:
             partners of the left poles (a right segment is never a pole by itself: it gives the left
             pole its 3D). A partner under the left threshold whose 3D fails the pole spec's diameter
             gate is not used: the left pole is kept, in 2D. ``None``: ``PARTNER_FRACTION`` x ``threshold``.
+        fusion: the stereo score (:mod:`polenet.runtime.fusion`): ``"model"`` (default) takes the model's
+            metadata ``stereo_fusion`` where it has one; ``None`` turns it off; or a
+            :class:`~polenet.runtime.fusion.StereoFusion`. With it, in a stereo pair every left segment
+            scoring at least its ``floor`` is measured, its ``score`` is the fused probability, the
+            decision threshold applies to that, and the stored verification is off. A
+            ``verify_threshold`` given here turns the model's stored fusion off.
     """
 
     def __init__(self, model: OnnxModel, rig: StereoRig | None = None, spec: PoleSpec | None = None,
                  threshold: float | None = None, sigma_px: float = 0.25, verify_threshold: float | None = None,
-                 merge: bool = True, partner_threshold: float | None = None):
+                 merge: bool = True, partner_threshold: float | None = None, fusion="model"):
         self.model = model
         self.merge = bool(merge)
         self.rig = rig
@@ -115,6 +120,20 @@ class Detector:
         self.verify_threshold = min(self.threshold, float(vt)) if isinstance(vt, (int, float)) else self.threshold
         self.partner_threshold = min(self.verify_threshold, float(
             partner_threshold if partner_threshold is not None else PARTNER_FRACTION * self.threshold))
+        if isinstance(fusion, str) and fusion == "model":
+            # a verification threshold of one's own is the other stereo decision: the stored score is off
+            fusion = meta.get("stereo_fusion") if verify_threshold is None else None
+            if fusion is not None:
+                try:
+                    fusion = StereoFusion.from_metadata(fusion)
+                except (ValueError, KeyError, TypeError) as exc:
+                    raise InputError(model.path, f"unreadable stereo_fusion metadata: {exc}") from None
+        if fusion is not None and not isinstance(fusion, StereoFusion):
+            raise ValueError(f"fusion must be 'model', None or a StereoFusion, got {fusion!r}")
+        self.fusion = fusion
+        if fusion is not None:  # the fused score is the whole stereo decision
+            self.verify_threshold = self.threshold
+            self.partner_threshold = min(self.partner_threshold, fusion.floor)
         self.top_k = int(meta.get("top_k", 16))
         self.min_area = int(meta.get("min_area", 50))
         # the model was trained on images no larger than this (longest side); the perception runs at
@@ -127,13 +146,14 @@ class Detector:
     def load(cls, model: str | os.PathLike | None = None, rig: StereoRig | None = None,
              spec: PoleSpec | str | os.PathLike | None = None, threshold: float | None = None,
              threads: int = 2, verify_threshold: float | None = None, merge: bool = True,
-             partner_threshold: float | None = None) -> "Detector":
+             partner_threshold: float | None = None, fusion="model") -> "Detector":
         """Load an exported ONNX model (a file, or a shipped name: ``stereo``, ``photos``, ``hand-tuned``;
         ``None``: ``stereo``)."""
         if spec is not None and not isinstance(spec, PoleSpec):
             spec = load_spec(spec)
         return cls(OnnxModel.load(model, threads=threads), rig=rig, spec=spec, threshold=threshold,
-                   verify_threshold=verify_threshold, merge=merge, partner_threshold=partner_threshold)
+                   verify_threshold=verify_threshold, merge=merge, partner_threshold=partner_threshold,
+                   fusion=fusion)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -207,8 +227,10 @@ class Detector:
         seg_r = segs[1] if right is not None else None
 
         stereo = rig is not None and right is not None
-        # in a stereo pair, segments down to verify_threshold are candidates that the 3D must confirm
-        low = self.verify_threshold if stereo else self.threshold
+        fusion = self.fusion if stereo else None
+        # in a stereo pair, segments down to verify_threshold (or the fusion's floor) are candidates
+        # that the 3D must confirm
+        low = fusion.floor if fusion is not None else (self.verify_threshold if stereo else self.threshold)
 
         def poles_of(seg: _Segments, t: float) -> list[int]:
             idx = [i for i in range(len(seg.scores)) if seg.scores[i] >= t]
@@ -223,21 +245,30 @@ class Detector:
 
         poles: list[PoleDetection] = []
         measurements = []
+        fused: dict[int, tuple[float, np.ndarray]] = {}  # left segment -> (stereo score, its features)
         for n, i in enumerate(left_idx):
             ld = left_desc[n]
             j = pairing[n]
             rd = right_desc[j] if j is not None else None
-            if seg_l.scores[i] < self.threshold and rd is None:
+            if fusion is None and seg_l.scores[i] < self.threshold and rd is None:
                 continue  # a low-scoring candidate needs its stereo verification: no right segment
             m = measure_pole(ld, rd, left, right, rig, self.spec, self.sigma_px) if stereo else None
             if (m is not None and m.diameter_ok is False and rd is not None and seg_l.scores[i] >= self.threshold
-                    and seg_r.scores[right_idx[j]] < low):
+                    and seg_r.scores[right_idx[j]] < (self.threshold if fusion is not None else low)):
                 # a weak partner that gives no pole's diameter is more likely the wrong segment than the
                 # confident left pole a wrong one: kept, without the partner's 3D
                 log.info("segment %s: partner %s (score %.2f) fails the diameter gate: kept in 2D",
                          seg_l.bbox(i), seg_r.bbox(right_idx[j]), seg_r.scores[right_idx[j]])
                 rd, m = None, measure_pole(ld, None, left, right, rig, self.spec, self.sigma_px)
-            if seg_l.scores[i] < self.threshold and not _verified(m):
+            score = float(seg_l.scores[i])
+            if fusion is not None and not (m is not None and m.diameter_ok is False):
+                # (a diameter outside the spec drops it below, whatever its score: no features kept)
+                f = candidate_features(score, None if rd is None else seg_r.scores[right_idx[j]], m)
+                score = fusion.probability(f)
+                fused[i] = (score, f)
+                if score < self.threshold:
+                    continue
+            elif seg_l.scores[i] < self.threshold and not _verified(m):
                 log.info("segment %s: score %.2f under %.2f and not verified in 3D: not a pole",
                          seg_l.bbox(i), seg_l.scores[i], self.threshold)
                 continue
@@ -246,7 +277,7 @@ class Detector:
                          seg_l.bbox(i), m.diameter, self.spec.diameter_min_m, self.spec.diameter_max_m)
                 continue
             det = PoleDetection(
-                score=float(seg_l.scores[i]),
+                score=score,
                 left=View2D(bbox=seg_l.bbox(i), centroid=ld.centroid.tolist(), axis_angle_deg=ld.axis_angle_deg),
                 right=None if rd is None else View2D(bbox=seg_r.bbox(right_idx[j]), centroid=rd.centroid.tolist(),
                                                      axis_angle_deg=rd.axis_angle_deg),
@@ -262,6 +293,9 @@ class Detector:
                 log.info("pole %s: 3D not measured: %s", det.left.bbox, m.reason)
             poles.append(det)
             measurements.append((ld, rd, m))
+        if fusion is not None:  # INTERFACE.md: poles sorted by score, highest first
+            order = sorted(range(len(poles)), key=lambda k: -poles[k].score)
+            poles, measurements = [poles[k] for k in order], [measurements[k] for k in order]
         t2 = time.perf_counter()
 
         crossarms: list[CrossarmDetection] = []
@@ -300,7 +334,10 @@ class Detector:
         result = DetectionResult(image_size=(w, h), model_name=self.model.name, model_sha256=self.model.sha256,
                                  poles=poles, crossarms=crossarms)
         if keep_all:
-            result.candidates = [Candidate(score=float(seg_l.scores[i]), bbox=seg_l.bbox(i), mask=seg_l.mask(i))
+            # with the stereo score, a measured candidate carries it (and its features, for fitting)
+            result.candidates = [Candidate(score=fused[i][0] if i in fused else float(seg_l.scores[i]),
+                                           bbox=seg_l.bbox(i), mask=seg_l.mask(i),
+                                           features=fused[i][1] if i in fused else None)
                                  for i in range(len(seg_l.scores))]
         result.timing_ms = {"perception": 1e3 * (t1 - t0), "pole_geometry": 1e3 * (t2 - t1),
                             "crossarm": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}

@@ -136,6 +136,8 @@ class Candidate:
     score: float
     bbox: Sequence[int]
     mask: np.ndarray = field(repr=False)
+    #: the stereo score's features (polenet.runtime.fusion.FEATURES) where the detector measured them
+    features: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass

@@ -214,16 +214,18 @@ def test_stereo_verification_admits_a_low_scoring_pole(demo):
     for name in ("stereo", "stereo-fast"):  # off in the shipped files (INTERFACE.md lists no pole under the threshold)
         det = Detector.load(name, rig=rig)
         assert det.verify_threshold == det.threshold
-    # a model that stores one uses it at its own threshold; a threshold of one's own is the whole
-    # operating point, and the stored verification is off with it
+    # a model that stores one (and no stereo score) uses it at its own threshold; a threshold of one's
+    # own is the whole operating point, and the stored verification is off with it
     model = OnnxModel.load("stereo")
-    model.metadata = {**model.metadata, "verify_threshold": 0.6}  # this instance only
+    model.metadata = {**{k: v for k, v in model.metadata.items() if k != "stereo_fusion"},
+                      "verify_threshold": 0.6}  # this instance only
     assert Detector(model, rig=rig).verify_threshold == pytest.approx(0.6)
     assert Detector(model, rig=rig, threshold=0.9).verify_threshold == pytest.approx(0.9)
-    strict = Detector.load("stereo", rig=rig, threshold=0.999)
+    strict = Detector.load("stereo", rig=rig, threshold=0.999, fusion=None)
     assert strict.verify_threshold == 0.999
     assert not strict.detect(left, right).poles
     verifying = Detector.load("stereo", rig=rig, threshold=0.999, verify_threshold=0.3)
+    assert verifying.fusion is None  # a verification of one's own turns the stored stereo score off
     poles = verifying.detect(left, right).poles
     assert len(poles) == 1 and poles[0].score < 0.999 and poles[0].diameter is not None
     # a single photo has no 3D to verify with: the decision threshold alone
@@ -254,11 +256,12 @@ def test_a_weak_right_partner_gives_a_confident_left_pole_its_3d(demo):
     the left one above the partner threshold (0.6 x 0.9 by default), and the 3D is the full pair's."""
     rig = StereoRig.load(demo / "calib.yaml")
     left, right = cv2.imread(str(demo / "left.png")), cv2.imread(str(demo / "right.png"))
-    full = Detector.load("stereo", rig=rig).detect(left, right).poles[0]
+    # the segment scores themselves (the stereo score would add the partner's): fusion off
+    full = Detector.load("stereo", rig=rig, fusion=None).detect(left, right).poles[0]
     cut = right.copy()
     cut[:180, 270:365] = right[:180, 240:241]
     cut[300:, 270:365] = right[300:, 240:241]
-    det = Detector.load("stereo", rig=rig, threshold=0.9)
+    det = Detector.load("stereo", rig=rig, threshold=0.9, fusion=None)
     assert det.partner_threshold == pytest.approx(0.54)
     frag = [c.score for c in det.detect(cut, keep_all=True).candidates if c.bbox[0] < 365 and c.bbox[2] > 270]
     assert frag and det.partner_threshold < max(frag) < det.threshold

@@ -1,0 +1,93 @@
+"""The stereo score: one pole probability from both cameras' classifiers and the pole's 3D.
+
+In a single photo a pole's ``score`` is the segment classifier's probability. In a calibrated stereo
+pair the detector knows more about a left segment than its shape and colour: whether the right image
+has a partner segment, how sure the classifier is of that one, and whether their 3D is a pole's (the
+diameter inside the pole spec, the two cameras' radii alike, as a round pole's are). A model whose
+metadata holds ``stereo_fusion`` scores a stereo candidate by a logistic model of those (fitted on
+labelled pairs by :mod:`polenet.train.fit_fusion`, stored in the ONNX file beside the network); the
+pole's ``score`` is that probability, and the model's one decision threshold applies to it, as
+INTERFACE.md asks: no listed pole scores under it.
+
+Features of a left candidate (``FEATURES``):
+
+- ``left_logit``: the logit of the left segment's classifier probability (clipped to 1e-4 .. 1 - 1e-4);
+- ``partner``: 1 when a right segment was paired with it (the epipolar pairing of the detector);
+- ``partner_logit``: that partner's logit, 0 without one;
+- ``verified``: 1 when the pair was measured in 3D with the diameter inside the spec and the radii
+  within ``VERIFY_RADIUS_AGREEMENT`` of each other;
+- ``radius_disagreement``: ``|r_l - r_r| / max(r_l, r_r)`` of the two cameras' radii, clipped to
+  [0, 1]; 1 when either is missing.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["FEATURES", "StereoFusion", "candidate_features"]
+
+FEATURES = ("left_logit", "partner", "partner_logit", "verified", "radius_disagreement")
+#: radii of the two cameras within this fraction of each other: a round pole (the verified feature)
+VERIFY_RADIUS_AGREEMENT = 0.10
+
+
+def _logit(p: float) -> float:
+    p = min(max(float(p), 1e-4), 1.0 - 1e-4)
+    return float(np.log(p / (1.0 - p)))
+
+
+def candidate_features(left_score: float, partner_score: float | None, measurement) -> np.ndarray:
+    """The ``FEATURES`` vector of one left candidate (``measurement``: its
+    :class:`~polenet.runtime.pole.PoleMeasurement` or ``None``)."""
+    m = measurement
+    has = partner_score is not None
+    verified = bool(m is not None and m.measured and m.diameter_ok is True
+                    and m.radii_agree(VERIFY_RADIUS_AGREEMENT))
+    r_l = m.extra.get("radius_left_m") if m is not None else None
+    r_r = m.extra.get("radius_right_m") if m is not None else None
+    dis = 1.0
+    if r_l is not None and r_r is not None and max(r_l, r_r) > 0:
+        dis = min(1.0, abs(r_l - r_r) / max(r_l, r_r))
+    return np.array([_logit(left_score), float(has), _logit(partner_score) if has else 0.0, float(verified), dis])
+
+
+@dataclass(frozen=True)
+class StereoFusion:
+    """A logistic model over ``FEATURES``.
+
+    Attributes:
+        weights: one weight per feature.
+        bias: the intercept.
+        floor: left segments scoring under this are not candidates (not measured, not listed).
+    """
+
+    weights: tuple[float, ...]
+    bias: float
+    floor: float
+
+    def __post_init__(self):
+        if len(self.weights) != len(FEATURES):
+            raise ValueError(f"stereo_fusion needs {len(FEATURES)} weights ({', '.join(FEATURES)}), "
+                             f"got {len(self.weights)}")
+        if not (np.all(np.isfinite(self.weights)) and np.isfinite(self.bias) and 0.0 <= self.floor < 1.0):
+            raise ValueError("stereo_fusion weights and bias must be finite, floor in [0, 1)")
+
+    def probability(self, features: np.ndarray) -> float:
+        z = float(np.dot(self.weights, features) + self.bias)
+        return float(1.0 / (1.0 + np.exp(-np.clip(z, -60.0, 60.0))))
+
+    def to_json(self) -> str:
+        return json.dumps({"features": list(FEATURES), "weights": [float(w) for w in self.weights],
+                           "bias": float(self.bias), "floor": float(self.floor)})
+
+    @classmethod
+    def from_metadata(cls, value) -> "StereoFusion":
+        """From a model's ``stereo_fusion`` metadata (decoded JSON or its string); ``ValueError`` when
+        it is not one this runtime reads."""
+        if isinstance(value, str):
+            value = json.loads(value)
+        if not isinstance(value, dict) or list(value.get("features", [])) != list(FEATURES):
+            raise ValueError(f"stereo_fusion metadata must name the features {list(FEATURES)}")
+        return cls(tuple(float(w) for w in value["weights"]), float(value["bias"]), float(value["floor"]))

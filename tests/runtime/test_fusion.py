@@ -1,0 +1,111 @@
+"""The stereo score (polenet.runtime.fusion): features, the Detector's use of it, its fit and its file."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from polenet import Detector, StereoRig
+from polenet.errors import InputError
+from polenet.runtime.demo import write_demo_pair
+from polenet.runtime.fusion import FEATURES, StereoFusion
+from polenet.runtime.model import OnnxModel
+from polenet.train.fit_fusion import best_f1, fit_logistic
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> Path:
+    return write_demo_pair(tmp_path_factory.mktemp("demo") / "pair")
+
+
+def _pair(demo):
+    return (cv2.imread(str(demo / "left.png")), cv2.imread(str(demo / "right.png")),
+            StereoRig.load(demo / "calib.yaml"))
+
+
+def test_fusion_validates_and_round_trips():
+    f = StereoFusion((1.0, 0.0, 0.5, 1.0, -1.0), -0.5, 0.3)
+    assert StereoFusion.from_metadata(f.to_json()) == f
+    with pytest.raises(ValueError, match="weights"):
+        StereoFusion((1.0, 2.0), 0.0, 0.3)
+    with pytest.raises(ValueError, match="finite"):
+        StereoFusion((float("nan"),) + (0.0,) * 4, 0.0, 0.3)
+    with pytest.raises(ValueError, match="features"):
+        StereoFusion.from_metadata({"features": ["left_logit"], "weights": [1.0], "bias": 0.0, "floor": 0.3})
+    assert f.probability(np.zeros(len(FEATURES))) == pytest.approx(1 / (1 + np.exp(0.5)))
+
+
+def test_collected_features_are_the_pairs(demo):
+    left, right, rig = _pair(demo)
+    collector = StereoFusion((0.0,) * len(FEATURES), 0.0, 0.3)
+    det = Detector.load("stereo", rig=rig, fusion=collector)
+    res = det.detect(left, right, keep_all=True)
+    measured = [c for c in res.candidates if c.features is not None]
+    assert measured and all(c.score == pytest.approx(0.5) for c in measured)  # the collector's prior
+    plain = Detector.load("stereo", rig=rig, fusion=None).detect(left, right, keep_all=True)
+    raw = {tuple(c.bbox): c.score for c in plain.candidates}
+    pole = max(measured, key=lambda c: c.features[0])
+    f = dict(zip(FEATURES, pole.features))
+    # the demo pole: the left segment's logit, a right partner, verified, radii within 10 %
+    assert 1 / (1 + np.exp(-f["left_logit"])) == pytest.approx(raw[tuple(pole.bbox)], abs=1e-4)
+    assert f["partner"] == 1 and f["partner_logit"] > 0 and f["verified"] == 1
+    assert 0 <= f["radius_disagreement"] <= 0.1
+    # a photo (no right image) never uses the stereo score
+    mono = det.detect(left, None, keep_all=True)
+    assert all(c.features is None for c in mono.candidates)
+
+
+def test_the_stereo_score_decides_and_is_listed(demo):
+    left, right, rig = _pair(demo)
+    reject = Detector.load("stereo", rig=rig, fusion=StereoFusion((0.0,) * len(FEATURES), -50.0, 0.3))
+    assert reject.detect(left, right).poles == []
+    accept = Detector.load("stereo", rig=rig, fusion=StereoFusion((0.0, 0.0, 0.0, 40.0, 0.0), -20.0, 0.3))
+    res = accept.detect(left, right)
+    assert res.poles and all(p.score >= accept.threshold for p in res.poles)  # INTERFACE.md
+    scores = [p.score for p in res.poles]
+    assert scores == sorted(scores, reverse=True)
+    assert res.poles[0].position is not None  # the verified pole keeps its 3D
+
+
+def test_model_metadata_carries_the_fusion(demo, tmp_path):
+    pytest.importorskip("onnx")
+    from polenet.train.fit_fusion import write_model
+
+    left, right, rig = _pair(demo)
+    src = OnnxModel.load("stereo")
+    fusion = StereoFusion((0.0,) * len(FEATURES), -50.0, 0.3)
+    out = tmp_path / "fused.onnx"
+    write_model(Path(src.path), out, fusion, {"data": ["test"]})
+    det = Detector.load(str(out), rig=rig)
+    assert det.fusion == fusion and det.verify_threshold == det.threshold
+    assert det.detect(left, right).poles == []
+    assert det.detect(left, None).poles  # photos keep the segment score
+    assert Detector.load(str(out), rig=rig, fusion=None).detect(left, right).poles
+    # unreadable metadata: one clear error naming the file
+    import onnx
+
+    m = onnx.load(str(out))
+    for p in m.metadata_props:
+        if p.key == "stereo_fusion":
+            p.value = '{"features": ["x"], "weights": [1], "bias": 0, "floor": 0.3}'
+    bad = tmp_path / "bad.onnx"
+    onnx.save_model(m, str(bad))
+    with pytest.raises(InputError, match="bad.onnx.*stereo_fusion"):
+        Detector.load(str(bad))
+
+
+def test_fit_logistic_recovers_a_known_model():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(4000, 3))
+    w_true, b_true = np.array([2.0, -1.0, 0.5]), -0.7
+    y = (rng.random(4000) < 1 / (1 + np.exp(-(x @ w_true + b_true)))).astype(float)
+    w, b = fit_logistic(x, y, l2=1e-6)
+    assert np.allclose(w, w_true, atol=0.2) and b == pytest.approx(b_true, abs=0.15)
+
+
+def test_best_f1_counts_poles_without_candidates():
+    prob, y = np.array([0.9, 0.8, 0.4, 0.2]), np.array([1.0, 1.0, 0.0, 0.0])
+    t, f1 = best_f1(prob, y, n_gt=3)  # a third pole has no candidate at all
+    assert t == pytest.approx(0.8) and f1 == pytest.approx(2 * 2 / (2 + 0 + 3))
