@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="in stereo pairs, also take segments scoring at least this (under the model's decision "
                    "threshold) whose 3D confirms a pole (diameter in the pole spec, both cameras' radii agree); "
                    "default: the model's stored value, if any and --threshold is not given, else off")
+    p.add_argument("--no-stereo-score", action="store_true",
+                   help="in stereo pairs, score a pole by its left segment's classifier alone, not by the model's "
+                   "stored stereo score (both cameras' classifiers and the pair's 3D)")
     p.add_argument("--partner-threshold", type=float, default=None,
                    help="in stereo pairs, right-image segments scoring at least this are the candidate partners "
                    "that give a left pole its 3D (a right segment is never a pole on its own); default: 0.6 x the "
@@ -103,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     # one model load serves all pairs
     detector = Detector.load(args.model, spec=spec, threshold=args.threshold,
                              verify_threshold=args.verify_threshold, merge=not args.no_merge,
-                             partner_threshold=args.partner_threshold)
+                             partner_threshold=args.partner_threshold,
+                             fusion=None if args.no_stereo_score else "model")
 
     if args.left:
         left = read_image(args.left)

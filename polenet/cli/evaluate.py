@@ -46,6 +46,9 @@ def register(subparsers) -> None:
     p.add_argument("--verify-threshold", type=float, default=None, metavar="T",
                    help="stereo verification threshold for every polenet model instead of its own (--verify-threshold "
                    "1 turns it off)")
+    p.add_argument("--no-stereo-score", action="store_true",
+                   help="score stereo candidates by their left segment alone, not by a model's stored stereo score "
+                   "(both cameras' classifiers and the pair's 3D; docs/evaluation.md, session 8)")
     p.add_argument("--bins", type=_bins, default=None, metavar="2-5,5-10,10-15",
                    help="distance bins in metres (default 2-5,5-10,10-15)")
     p.add_argument("--worst", type=int, default=12, metavar="K", help="images in each worst-case grid (default 12)")
@@ -74,11 +77,12 @@ def run(args) -> int:
                + f" --out-dir {shlex.quote(args.out_dir)}" + (f" --limit {args.limit}" if args.limit else "")
                + (" --iou mask" if args.iou == "mask" else "") + (" --no-axis-rule" if args.no_axis_rule else "") + (" --no-merge" if args.no_merge else "")
                + (f" --threshold {args.threshold:g}" if args.threshold is not None else "")
-               + (f" --verify-threshold {args.verify_threshold:g}" if args.verify_threshold is not None else ""))
+               + (f" --verify-threshold {args.verify_threshold:g}" if args.verify_threshold is not None else "")
+               + (" --no-stereo-score" if args.no_stereo_score else ""))
     report = evaluate_dataset(args.dataset, models, args.out_dir, limit=args.limit, bins=bins, iou=args.iou,
                               axis_rule=not args.no_axis_rule, worst=args.worst, progress=not args.no_progress,
                               command=command, merge=not args.no_merge, threshold=args.threshold,
-                              verify_threshold=args.verify_threshold)
+                              verify_threshold=args.verify_threshold, stereo_score=not args.no_stereo_score)
     print(format_summary(report))
     print(f"report: {args.out_dir}/report.md (figures and report.json beside it)")
     return 0

@@ -463,12 +463,13 @@ def evaluate_image(detector, item, rig, truth: dict | None, iou: str = "box", ax
 
 # ---------------------------------------------------------------------------------------------- per model
 def load_model(name: str, rig=None, merge: bool = True, threshold: float | None = None,
-               verify_threshold: float | None = None):
+               verify_threshold: float | None = None, stereo_score: bool = True):
     """A :class:`polenet.Detector` for ``name`` (shipped name or ONNX file), or the OpenCV peer.
 
     ``merge``: the detector joins collinear fragments of accepted segments (``Detector(merge=)``);
     ``threshold``: decision threshold instead of the model's own (``None``: the model's; not the peer's);
-    ``verify_threshold``: the stereo verification threshold instead of the model's own (``Detector``)."""
+    ``verify_threshold``: the stereo verification threshold instead of the model's own (``Detector``);
+    ``stereo_score``: ``False`` turns a model's stored stereo score off (``Detector(fusion=None)``)."""
     if name == PEER_NAME:
         from polenet.evaluate.peer import OpenCVPeer, peer_bounds_from
 
@@ -482,15 +483,17 @@ def load_model(name: str, rig=None, merge: bool = True, threshold: float | None 
         return OpenCVPeer(bounds=bounds, rig=rig)
     from polenet import Detector
 
-    return Detector.load(name, rig=rig, merge=merge, threshold=threshold, verify_threshold=verify_threshold)
+    return Detector.load(name, rig=rig, merge=merge, threshold=threshold, verify_threshold=verify_threshold,
+                         fusion="model" if stereo_score else None)
 
 
 class _RigCache:
     """One rig per calib.yaml, and one loaded model per (model, rig)."""
 
     def __init__(self, model: str, root: Path, merge: bool = True, threshold: float | None = None,
-                 verify_threshold: float | None = None):
+                 verify_threshold: float | None = None, stereo_score: bool = True):
         self.model = model
+        self.stereo_score = stereo_score
         self.root = root
         self.merge = merge
         self.threshold = threshold
@@ -519,7 +522,7 @@ class _RigCache:
         if self._det is None or key != self._det_key:
             rig = self._rigs.get(str(rig_path)) if rig_path is not None else None
             self._det = load_model(self.model, rig=rig, merge=self.merge, threshold=self.threshold,
-                                   verify_threshold=self.verify_threshold)
+                                   verify_threshold=self.verify_threshold, stereo_score=self.stereo_score)
             self._det_key = key
         return self._det
 
@@ -613,12 +616,13 @@ class ModelEval:
 def evaluate_model(model: str, dataset, bins: Sequence[tuple[float, float]] = M.DEFAULT_DISTANCE_BINS,
                    limit: int | None = None, iou: str = "box", axis_rule: bool = True,
                    progress: bool = True, merge: bool = True, threshold: float | None = None,
-                   verify_threshold: float | None = None) -> ModelEval:
+                   verify_threshold: float | None = None, stereo_score: bool = True) -> ModelEval:
     """Run one model over a dataset (the first ``limit`` items) and score every image."""
     from tqdm import tqdm
 
     items = list(dataset)[:limit] if limit else list(dataset)
-    cache = _RigCache(model, Path(dataset.root), merge=merge, threshold=threshold, verify_threshold=verify_threshold)
+    cache = _RigCache(model, Path(dataset.root), merge=merge, threshold=threshold, verify_threshold=verify_threshold,
+                      stereo_score=stereo_score)
     images: list[ImageEval] = []
     info: dict = {}
     fb = None
@@ -639,6 +643,7 @@ def evaluate_model(model: str, dataset, bins: Sequence[tuple[float, float]] = M.
         if not info:
             info = {"name": getattr(det, "model_name", model), "threshold": getattr(det, "threshold", None),
                     "verify_threshold": getattr(det, "verify_threshold", None),
+                    "stereo_score": getattr(det, "fusion", None) is not None,
                     "sha256": getattr(det, "sha256", None) or getattr(getattr(det, "model", None), "sha256", None),
                     "bounds": hsv_bounds_of(det)}
         truth = read_truth(Path(item.path).parent / "truth.json") if item.is_pair else None
@@ -708,7 +713,7 @@ def evaluate_dataset(dataset_path: str | os.PathLike, models: Sequence[str], out
                      limit: int | None = None, bins: Sequence[tuple[float, float]] = M.DEFAULT_DISTANCE_BINS,
                      iou: str = "box", axis_rule: bool = True, worst: int = 12, progress: bool = True,
                      command: str = "", merge: bool = True, threshold: float | None = None,
-                     verify_threshold: float | None = None) -> dict:
+                     verify_threshold: float | None = None, stereo_score: bool = True) -> dict:
     """Evaluate every model on one dataset and write ``report.md``, ``report.json`` and the plots.
 
     Returns:
@@ -734,7 +739,8 @@ def evaluate_dataset(dataset_path: str | os.PathLike, models: Sequence[str], out
     items = list(ds)[:limit] if limit else list(ds)
     n_truth = sum(1 for it in items if it.is_pair and (Path(it.path).parent / "truth.json").is_file())
     evals = [evaluate_model(m, ds, bins=bins, limit=limit, iou=iou, axis_rule=axis_rule, progress=progress,
-                            merge=merge, threshold=threshold, verify_threshold=verify_threshold) for m in models]
+                            merge=merge, threshold=threshold, verify_threshold=verify_threshold,
+                            stereo_score=stereo_score) for m in models]
     summaries = [e.summary() for e in evals]
     figures: dict[str, Any] = {}
     figures["pr_curves"] = plots.plot_pr_curves(summaries, out / "pr_curves.png",

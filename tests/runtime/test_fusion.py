@@ -109,3 +109,20 @@ def test_best_f1_counts_poles_without_candidates():
     prob, y = np.array([0.9, 0.8, 0.4, 0.2]), np.array([1.0, 1.0, 0.0, 0.0])
     t, f1 = best_f1(prob, y, n_gt=3)  # a third pole has no candidate at all
     assert t == pytest.approx(0.8) and f1 == pytest.approx(2 * 2 / (2 + 0 + 3))
+
+
+def test_detect_cli_no_stereo_score_gives_the_segment_score(demo, tmp_path):
+    import json
+
+    from polenet.cli.main import main
+
+    left, right, rig = _pair(demo)
+    plain = Detector.load("stereo", rig=rig, fusion=None).detect(left, right).poles[0].score
+    fused = Detector.load("stereo", rig=rig).detect(left, right).poles[0].score
+    assert fused != pytest.approx(plain, abs=1e-6)  # the shipped model stores a stereo score
+    scores = {}
+    for flag in ([], ["--no-stereo-score"]):
+        out = tmp_path / ("plain" if flag else "fused")
+        assert main(["detect", str(demo), "--out-dir", str(out)] + flag) == 0
+        scores[bool(flag)] = json.loads((out / f"{demo.name}.json").read_text())["poles"][0]["score"]
+    assert scores[True] == pytest.approx(plain) and scores[False] == pytest.approx(fused)
