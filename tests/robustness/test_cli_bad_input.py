@@ -498,8 +498,13 @@ def test_detect_threshold_out_of_range(tmp_path, capfd, flag, value):
 
 
 def test_detect_threshold_is_applied(tmp_path, capfd):
-    """--threshold moves the decision: the demo pole (score about 0.97) is gone at 0.99."""
+    """--threshold moves the decision: the demo pole (stereo score about 0.9987, its left segment's
+    about 0.96) is gone at 0.9995, and at 0.99 with the segment score alone."""
     assert main(["detect", "--demo", str(tmp_path / "a")]) == 0
     assert len(json.loads((tmp_path / "a" / "detections.json").read_text())["poles"]) == 1
-    assert main(["detect", "--demo", str(tmp_path / "b"), "--threshold", "0.99"]) == 0
+    assert main(["detect", "--demo", str(tmp_path / "b"), "--threshold", "0.9995"]) == 0
     assert json.loads((tmp_path / "b" / "detections.json").read_text())["poles"] == []
+    assert main(["detect", "--demo", str(tmp_path / "c"), "--threshold", "0.99"]) == 0
+    assert len(json.loads((tmp_path / "c" / "detections.json").read_text())["poles"]) == 1
+    assert main(["detect", "--demo", str(tmp_path / "d"), "--threshold", "0.99", "--no-stereo-score"]) == 0
+    assert json.loads((tmp_path / "d" / "detections.json").read_text())["poles"] == []
