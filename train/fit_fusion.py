@@ -133,6 +133,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--floor", type=float, default=0.3, help="left segments under this are not candidates")
     ap.add_argument("--l2", type=float, default=1.0, help="L2 weight of the logistic regression")
     args = ap.parse_args(argv)
+    if not 0.0 <= args.floor < 1.0:
+        ap.error(f"--floor must be in [0, 1), got {args.floor}")
+    if not args.l2 >= 0.0:
+        ap.error(f"--l2 must be >= 0, got {args.l2}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from polenet.runtime.model import OnnxModel
 

@@ -126,3 +126,40 @@ def test_detect_cli_no_stereo_score_gives_the_segment_score(demo, tmp_path):
         assert main(["detect", str(demo), "--out-dir", str(out)] + flag) == 0
         scores[bool(flag)] = json.loads((out / f"{demo.name}.json").read_text())["poles"][0]["score"]
     assert scores[True] == pytest.approx(plain) and scores[False] == pytest.approx(fused)
+
+
+def test_fit_fusion_bad_input_is_one_line(tmp_path, capsys):
+    from polenet.train.fit_fusion import main
+
+    out = tmp_path / "x.onnx"
+    assert main(["stereo", "--data", str(tmp_path / "none"), "--out", str(out)]) == 2
+    assert "dataset folder does not exist" in capsys.readouterr().out
+    assert main([str(tmp_path / "missing.onnx"), "--data", str(tmp_path), "--out", str(out)]) == 2
+    assert "missing.onnx" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["stereo", "--data", str(tmp_path), "--out", str(out), "--floor", "1.5"])
+    assert "--floor must be in [0, 1)" in capsys.readouterr().err
+    assert not out.exists()  # nothing half-written
+
+
+def test_fit_fusion_end_to_end_on_rendered_pairs(tmp_path, capsys):
+    """Render labelled pairs, fit, write: the new file carries a stereo score the Detector reads, its
+    graph and every other metadata entry are the source's, and the fit is recorded."""
+    onnx = pytest.importorskip("onnx")
+    from polenet.data.synth.generate import generate_dataset
+    from polenet.train.fit_fusion import main
+
+    data = tmp_path / "pairs"
+    generate_dataset(data, 4, seed=11, workers=1, progress=False)
+    out = tmp_path / "fused.onnx"
+    assert main(["stereo", "--data", str(data), "--out", str(out)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    src, new = OnnxModel.load("stereo"), OnnxModel.load(str(out))
+    fusion = StereoFusion.from_metadata(new.metadata["stereo_fusion"])
+    assert fusion.floor == 0.3 and any(w != 0 for w in fusion.weights)
+    fit = new.metadata["stereo_fusion_fit"]
+    assert fit["source_sha256"] == src.sha256 and fit["candidates"] >= fit["positives"] >= 1
+    same = {k: v for k, v in src.metadata.items() if not k.startswith("stereo_fusion")}
+    assert {k: v for k, v in new.metadata.items() if not k.startswith("stereo_fusion")} == same
+    a, b = onnx.load(str(Path(src.path))), onnx.load(str(out))
+    assert a.graph.SerializeToString() == b.graph.SerializeToString()
