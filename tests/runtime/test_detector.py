@@ -251,9 +251,9 @@ def test_upsampled_label_stats_equal_a_full_search(small, size):
 
 
 def test_a_weak_right_partner_gives_a_confident_left_pole_its_3d(demo):
-    """The right pole cut to rows 180-300 (the background copied over the rest) scores 0.85, under a
-    decision threshold of 0.9 that the left pole (0.96) passes: not a pole on its own, but the partner of
-    the left one above the partner threshold (0.6 x 0.9 by default), and the 3D is the full pair's."""
+    """The right pole cut to rows 180-300 (the background copied over the rest) scores 0.90, under a
+    decision threshold of 0.93 that the left pole (0.96) passes: not a pole on its own, but the partner of
+    the left one above the partner threshold (0.6 x 0.93 by default), and the 3D is the full pair's."""
     rig = StereoRig.load(demo / "calib.yaml")
     left, right = cv2.imread(str(demo / "left.png")), cv2.imread(str(demo / "right.png"))
     # the segment scores themselves (the stereo score would add the partner's): fusion off
@@ -261,8 +261,8 @@ def test_a_weak_right_partner_gives_a_confident_left_pole_its_3d(demo):
     cut = right.copy()
     cut[:180, 270:365] = right[:180, 240:241]
     cut[300:, 270:365] = right[300:, 240:241]
-    det = Detector.load("stereo", rig=rig, threshold=0.9, fusion=None)
-    assert det.partner_threshold == pytest.approx(0.54)
+    det = Detector.load("stereo", rig=rig, threshold=0.93, fusion=None)
+    assert det.partner_threshold == pytest.approx(0.558)
     frag = [c.score for c in det.detect(cut, keep_all=True).candidates if c.bbox[0] < 365 and c.bbox[2] > 270]
     assert frag and det.partner_threshold < max(frag) < det.threshold
     (p,) = det.detect(left, cut).poles
@@ -271,7 +271,7 @@ def test_a_weak_right_partner_gives_a_confident_left_pole_its_3d(demo):
     assert abs(p.diameter - full.diameter) < 0.01
     # partners held to the decision threshold (and no stereo verification, whose candidates are partners
     # too): the left pole stays, in 2D only
-    strict = Detector.load("stereo", rig=rig, threshold=0.9, verify_threshold=0.9, partner_threshold=0.9)
+    strict = Detector.load("stereo", rig=rig, threshold=0.93, verify_threshold=0.93, partner_threshold=0.93)
     (q,) = strict.detect(left, cut).poles
     assert q.right is None and q.position is None and q.diameter is None
 

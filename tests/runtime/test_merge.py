@@ -15,9 +15,9 @@ def model():
 
 
 #: the decision threshold of these tests: the shipped classifier scores these synthetic rectangles
-#: 0.81-0.94 (session 6's stereo; its own threshold, 0.84, sits inside that spread): the merge's rules are
-#: under test here, not where the model puts its operating point
-THRESHOLD = 0.8
+#: 0.79-0.84 (session 8's stereo; session 6's 0.81-0.94): the merge's rules are under test here, not
+#: where the model puts its operating point
+THRESHOLD = 0.75
 
 
 def _run(model, mask, threshold=None):
