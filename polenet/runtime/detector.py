@@ -261,13 +261,14 @@ class Detector:
                          seg_l.bbox(i), seg_r.bbox(right_idx[j]), seg_r.scores[right_idx[j]])
                 rd, m = None, measure_pole(ld, None, left, right, rig, self.spec, self.sigma_px)
             score = float(seg_l.scores[i])
-            if fusion is not None and not (m is not None and m.diameter_ok is False):
-                # (a diameter outside the spec drops it below, whatever its score: no features kept)
-                f = candidate_features(score, None if rd is None else seg_r.scores[right_idx[j]], m)
-                score = fusion.probability(f)
-                fused[i] = (score, f)
-                if score < self.threshold:
-                    continue
+            if fusion is not None:
+                if not (m is not None and m.diameter_ok is False):
+                    # (a diameter outside the spec drops it below, whatever its score: no features kept)
+                    f = candidate_features(score, None if rd is None else seg_r.scores[right_idx[j]], m)
+                    score = fusion.probability(f)
+                    fused[i] = (score, f)
+                    if score < self.threshold:
+                        continue
             elif seg_l.scores[i] < self.threshold and not _verified(m):
                 log.info("segment %s: score %.2f under %.2f and not verified in 3D: not a pole",
                          seg_l.bbox(i), seg_l.scores[i], self.threshold)
