@@ -335,9 +335,17 @@ class Detector:
         result = DetectionResult(image_size=(w, h), model_name=self.model.name, model_sha256=self.model.sha256,
                                  poles=poles, crossarms=crossarms)
         if keep_all:
-            # with the stereo score, a measured candidate carries it (and its features, for fitting)
-            result.candidates = [Candidate(score=fused[i][0] if i in fused else float(seg_l.scores[i]),
-                                           bbox=seg_l.bbox(i), mask=seg_l.mask(i),
+            # with the stereo score, a measured candidate carries it (and its features, for fitting); the
+            # others (under the floor, never listed) the same model's score of a candidate without a
+            # partner or 3D, so that one scale ranks them all (the evaluation's PR curves)
+            def cand_score(i: int) -> float:
+                if i in fused:
+                    return fused[i][0]
+                if fusion is None:
+                    return float(seg_l.scores[i])
+                return fusion.probability(candidate_features(float(seg_l.scores[i]), None, None))
+
+            result.candidates = [Candidate(score=cand_score(i), bbox=seg_l.bbox(i), mask=seg_l.mask(i),
                                            features=fused[i][1] if i in fused else None)
                                  for i in range(len(seg_l.scores))]
         result.timing_ms = {"perception": 1e3 * (t1 - t0), "pole_geometry": 1e3 * (t2 - t1),

@@ -163,3 +163,17 @@ def test_fit_fusion_end_to_end_on_rendered_pairs(tmp_path, capsys):
     assert {k: v for k, v in new.metadata.items() if not k.startswith("stereo_fusion")} == same
     a, b = onnx.load(str(Path(src.path))), onnx.load(str(out))
     assert a.graph.SerializeToString() == b.graph.SerializeToString()
+
+
+def test_unmeasured_candidates_share_the_stereo_scale(demo):
+    """Candidates under the floor (never listed) are scored by the same model, without partner or 3D."""
+    left, right, rig = _pair(demo)
+    fusion = StereoFusion((2.0, 0.0, 0.0, 0.0, 0.5), -0.3, 0.5)
+    res = Detector.load("stereo", rig=rig, fusion=fusion).detect(left, right, keep_all=True)
+    raw = {tuple(c.bbox): c.score for c in Detector.load("stereo", rig=rig, fusion=None)
+           .detect(left, right, keep_all=True).candidates}
+    below = [c for c in res.candidates if c.features is None]
+    assert below and all(raw[tuple(c.bbox)] < 0.5 for c in below)
+    for c in below:
+        z = 2.0 * np.log(raw[tuple(c.bbox)] / (1 - raw[tuple(c.bbox)])) + 0.5 * 1.0 - 0.3
+        assert c.score == pytest.approx(1 / (1 + np.exp(-z)), abs=1e-6)
