@@ -25,7 +25,7 @@ import numpy as np
 
 from polenet.atomic import atomic_path
 from polenet.errors import InputError
-from polenet.runtime.fusion import FEATURES, StereoFusion
+from polenet.runtime.fusion import FEATURES, StereoFusion, _logit
 
 log = logging.getLogger(__name__)
 
@@ -43,9 +43,8 @@ def collect(model: str, datasets: list[str], floor: float) -> tuple[np.ndarray, 
     from polenet.data.dataset import load_dataset
     from polenet.evaluate.run import _RigCache
     from polenet.imageio import read_image
-    from polenet.runtime.fusion import FEATURES as F
 
-    collector = StereoFusion(tuple([0.0] * len(F)), 0.0, floor)
+    collector = StereoFusion(tuple([0.0] * len(FEATURES)), 0.0, floor)
     feats, labels, scores, n_gt = [], [], [], 0
     for path in datasets:
         ds = load_dataset(path)
@@ -78,7 +77,7 @@ def collect(model: str, datasets: list[str], floor: float) -> tuple[np.ndarray, 
         log.info("%s: %d candidates so far, %d labelled poles", path, len(labels), n_gt)
     if not labels:
         raise InputError(datasets[0], "no stereo candidates to fit on (no labelled pairs with calib.yaml?)")
-    return np.array(feats).reshape(-1, len(F)), np.array(labels), np.array(scores), n_gt
+    return np.array(feats).reshape(-1, len(FEATURES)), np.array(labels), np.array(scores), n_gt
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, iters: int = 50) -> tuple[np.ndarray, float]:
@@ -147,8 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         prob = 1.0 / (1.0 + np.exp(-np.clip(x @ w + b, -60, 60)))
         t_star, f1 = best_f1(prob, y, n_gt)
         thr = float(src.metadata.get("decision_threshold", 0.5))
-        lg = lambda p: float(np.log(p / (1 - p)))  # noqa: E731
-        b += lg(thr) - lg(min(max(t_star, 1e-4), 1 - 1e-4))
+        b += _logit(thr) - _logit(t_star)  # the fitted best-F1 threshold falls on the model's own
         keep = seg >= thr
         tp0, fp0 = float(y[keep].sum()), float((y[keep] == 0).sum())
         f1_0 = 2 * tp0 / max(tp0 + fp0 + n_gt, 1e-9)
