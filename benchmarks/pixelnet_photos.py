@@ -40,34 +40,35 @@ while step < a.steps:
         if step % 100 == 0: print(step, "%.4f" % float(loss), "%.0fs" % (time.time() - t0), flush=True)
         if step >= a.steps: break
 net.eval(); res = {}
+import cv2
+from polenet.evaluate.matching import box_iou
+
+
+def component_boxes(mask):
+    """Boxes [x0, y0, x1, y1] of the 8-connected components of a uint8 mask, at least 4 px^2."""
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    return [(x, y, x + w, y + h) for x, y, w, h, _ in stats[1:] if w * h >= 4]
+
+
+# box bound: the fraction of labelled poles that some connected component of (logit > thr) covers at box
+# IoU >= 0.5 (no classifier can find the others; benchmarks/photos_box_bound.py for a model)
+cover = {thr: [0, 0] for thr in (0, 1, 2)}
 with torch.no_grad():
     lg, ts = [], []
     for b in list(vm.train_dataloader()):
         l = net(b["image"]); m = b["valid"] > 0
         lg.append(l[m]); ts.append(b["pole_mask"][m] > 0.5)
+        for k in range(len(l)):
+            inst = b["instances"][k, 0].numpy()
+            gt = [(xs.min(), ys.min(), xs.max() + 1, ys.max() + 1) for n in range(1, int(inst.max()) + 1)
+                  for ys, xs in [np.nonzero(inst == n)] if len(xs)]
+            for thr in cover:
+                pb = component_boxes(((l[k, 0] > thr) & m[k, 0]).numpy().astype(np.uint8))
+                cover[thr][0] += sum(any(box_iou(g, q) >= 0.5 for q in pb) for g in gt); cover[thr][1] += len(gt)
     lg = torch.cat(lg); ts = torch.cat(ts)
     for thr in (0, 1, 2, 3):
         p = lg > thr; tp = (p & ts).sum().item(); fp = (p & ~ts).sum().item(); fn = (~p & ts).sum().item()
         res[thr] = "IoU %.3f P %.3f R %.3f" % (tp / max(tp + fp + fn, 1), tp / max(tp + fp, 1), tp / max(tp + fn, 1))
-    # box bound: the fraction of labelled poles that some connected component of (logit > thr) covers
-    # at box IoU >= 0.5 (no classifier can find the others; benchmarks/photos_box_bound.py for a model)
-    import cv2
-    def boxes(lab, n):
-        return [(xs.min(), ys.min(), xs.max() + 1, ys.max() + 1) for k in range(1, n + 1)
-                for ys, xs in [np.nonzero(lab == k)] if len(xs)]
-    def iou(a, b):
-        iw, ih = min(a[2], b[2]) - max(a[0], b[0]), min(a[3], b[3]) - max(a[1], b[1])
-        i = max(iw, 0) * max(ih, 0); return i / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - i)
-    cover = {thr: [0, 0] for thr in (0, 1, 2)}
-    for b in list(vm.train_dataloader()):
-        l = net(b["image"])
-        for k in range(len(l)):
-            inst = b["instances"][k, 0].numpy(); gt = boxes(inst, int(inst.max()))
-            for thr in cover:
-                m = ((l[k, 0] > thr) & (b["valid"][k, 0] > 0)).numpy().astype(np.uint8)
-                n, lab = cv2.connectedComponents(m, connectivity=8)
-                pb = [bb for bb in boxes(lab, n - 1) if (bb[2] - bb[0]) * (bb[3] - bb[1]) >= 4]
-                cover[thr][0] += sum(any(iou(g, q) >= 0.5 for q in pb) for g in gt); cover[thr][1] += len(gt)
     for thr, (c, n) in cover.items():
         res[thr] += " boxes %.3f" % (c / max(n, 1))
 if a.save: torch.save(net.state_dict(), a.save)

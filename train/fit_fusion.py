@@ -30,35 +30,26 @@ from polenet.runtime.fusion import FEATURES, StereoFusion, _logit
 log = logging.getLogger(__name__)
 
 
-def _iou(a, b) -> float:
-    iw, ih = min(a[2], b[2]) - max(a[0], b[0]), min(a[3], b[3]) - max(a[1], b[1])
-    inter = max(iw, 0.0) * max(ih, 0.0)
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def collect(model: str, datasets: list[str], floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Candidates of every labelled stereo pair: features ``(N, F)``, labels ``(N,)``, segment scores
     ``(N,)``, and the number of labelled poles."""
+    from polenet import Detector
     from polenet.data.dataset import load_dataset
+    from polenet.evaluate.matching import box_iou
     from polenet.evaluate.run import _RigCache
     from polenet.imageio import read_image
 
-    collector = StereoFusion(tuple([0.0] * len(FEATURES)), 0.0, floor)
+    # one model load for every pair (the rig goes with each detect call); the collecting fusion measures
+    # every candidate down to the floor and keeps its features
+    det = Detector.load(model, fusion=StereoFusion(tuple([0.0] * len(FEATURES)), 0.0, floor))
     feats, labels, scores, n_gt = [], [], [], 0
     for path in datasets:
         ds = load_dataset(path)
         cache = _RigCache(model, Path(ds.root))
-        det = None
         for item in ds:
-            rig, rig_path = cache.rig_for(item)
+            rig, _ = cache.rig_for(item)
             if rig is None or item.right_path is None:
                 continue
-            if det is None:
-                det = cache.detector_for(rig_path)
-                det.fusion = collector
-                det.verify_threshold = det.threshold
-                det.partner_threshold = min(det.partner_threshold, floor)
             gt = [list(i.bbox) for i in item.instances if i.category == "pole"]
             n_gt += len(gt)
             res = det.detect(read_image(item.path), read_image(item.right_path), rig=rig, keep_all=True,
@@ -67,8 +58,8 @@ def collect(model: str, datasets: list[str], floor: float) -> tuple[np.ndarray, 
             cands.sort(key=lambda c: -float(np.asarray(c.features)[0]))
             free = list(range(len(gt)))
             for c in cands:
-                best = max(free, key=lambda g: _iou(c.bbox, gt[g]), default=None)
-                hit = best is not None and _iou(c.bbox, gt[best]) >= 0.5
+                best = max(free, key=lambda g: box_iou(c.bbox, gt[g]), default=None)
+                hit = best is not None and box_iou(c.bbox, gt[best]) >= 0.5
                 if hit:
                     free.remove(best)
                 feats.append(np.asarray(c.features, np.float64))

@@ -18,7 +18,7 @@ import numpy as np
 from polenet.errors import InputError
 from polenet.imageio import as_bgr, white_level
 from polenet.runtime.features import run_perception, score_segments
-from polenet.runtime.fusion import VERIFY_RADIUS_AGREEMENT, StereoFusion, candidate_features
+from polenet.runtime.fusion import StereoFusion, candidate_features, verified
 from polenet.runtime.merge import merge_collinear
 from polenet.runtime.model import OnnxModel
 from polenet.runtime.result import (Candidate, CrossarmDetection, DetectionResult, HoleDetection,
@@ -67,11 +67,6 @@ def _upsample_labels(labels: np.ndarray, stats: np.ndarray, size: tuple[int, int
 
 
 PARTNER_FRACTION = 0.6   # right partners down to this fraction of the threshold (see Detector)
-
-
-def _verified(m) -> bool:
-    """A pole measurement that confirms a pole: measured, diameter in the spec, radii that agree."""
-    return m is not None and m.measured and m.diameter_ok is True and m.radii_agree(VERIFY_RADIUS_AGREEMENT)
 
 
 class Detector:
@@ -269,7 +264,7 @@ class Detector:
                     fused[i] = (score, f)
                     if score < self.threshold:
                         continue
-            elif seg_l.scores[i] < self.threshold and not _verified(m):
+            elif seg_l.scores[i] < self.threshold and not verified(m):
                 log.info("segment %s: score %.2f under %.2f and not verified in 3D: not a pole",
                          seg_l.bbox(i), seg_l.scores[i], self.threshold)
                 continue

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FEATURES", "StereoFusion", "candidate_features"]
+__all__ = ["FEATURES", "StereoFusion", "candidate_features", "verified"]
 
 FEATURES = ("left_logit", "partner", "partner_logit", "verified", "radius_disagreement")
 #: radii of the two cameras within this fraction of each other: a round pole (the verified feature)
@@ -38,19 +38,23 @@ def _logit(p: float) -> float:
     return float(np.log(p / (1.0 - p)))
 
 
+def verified(m) -> bool:
+    """Whether a pole measurement (:class:`~polenet.runtime.pole.PoleMeasurement` or ``None``) confirms a
+    pole: measured, diameter inside the spec, the two cameras' radii within ``VERIFY_RADIUS_AGREEMENT``."""
+    return bool(m is not None and m.measured and m.diameter_ok is True and m.radii_agree(VERIFY_RADIUS_AGREEMENT))
+
+
 def candidate_features(left_score: float, partner_score: float | None, measurement) -> np.ndarray:
     """The ``FEATURES`` vector of one left candidate (``measurement``: its
     :class:`~polenet.runtime.pole.PoleMeasurement` or ``None``)."""
     m = measurement
     has = partner_score is not None
-    verified = bool(m is not None and m.measured and m.diameter_ok is True
-                    and m.radii_agree(VERIFY_RADIUS_AGREEMENT))
     r_l = m.extra.get("radius_left_m") if m is not None else None
     r_r = m.extra.get("radius_right_m") if m is not None else None
     dis = 1.0
     if r_l is not None and r_r is not None and max(r_l, r_r) > 0:
         dis = min(1.0, abs(r_l - r_r) / max(r_l, r_r))
-    return np.array([_logit(left_score), float(has), _logit(partner_score) if has else 0.0, float(verified), dis])
+    return np.array([_logit(left_score), float(has), _logit(partner_score) if has else 0.0, float(verified(m)), dis])
 
 
 @dataclass(frozen=True)

@@ -855,6 +855,8 @@ def fuse_texture_position(position: np.ndarray, position_cov: np.ndarray | None,
         ``(position (3,), position_cov, how)`` with ``how`` ``"fused"``, ``"texture"`` or ``"silhouettes"``.
     """
     p = np.asarray(position, np.float64)
+    if position_cov is None:
+        return p, position_cov, "silhouettes"
     rhat = np.r_[_undistort(np.asarray(seg.centroid, np.float64)[None], rig.K1, rig.D1)[0], 1.0]
     rhat /= np.linalg.norm(rhat)
     d = np.asarray(texture.direction, np.float64)
@@ -867,8 +869,6 @@ def fuse_texture_position(position: np.ndarray, position_cov: np.ndarray | None,
     p_t = (lam + radius_m / sin) * rhat
     delta = float((p_t - p) @ rhat)
     s_t2 = texture.line_point_sigma ** 2 + _TEXTURE_RADIUS_SIGMA_M ** 2
-    if position_cov is None:
-        return p, position_cov, "silhouettes"
     C = np.asarray(position_cov, np.float64)
     s_p2 = max(float(rhat @ C @ rhat), 1e-12)
     if abs(delta) <= 3.0 * math.sqrt(s_p2 + s_t2):

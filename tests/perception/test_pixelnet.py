@@ -9,6 +9,7 @@ from polenet.perception.model import PolePerception
 from polenet.perception.pixelnet import PixelNet, pixel_features
 
 PIXELNET = {"channels": 4, "dilations": [1, 2], "stride": 2}
+UNET = {"arch": "unet", "widths": [4, 6, 8], "stride": 2}
 
 
 def test_shapes_and_odd_sizes():
@@ -52,16 +53,17 @@ def test_bad_config():
         PolePerception.from_config({"pixelnet": 3})
 
 
-def test_onnx_parity_with_front_end(tmp_path):
+@pytest.mark.parametrize("cfg, size", [(PIXELNET, (128, 128)), (UNET, (127, 125))], ids=["dilated", "unet-odd-size"])
+def test_onnx_parity_with_front_end(tmp_path, cfg, size):
     pytest.importorskip("onnx")
     from polenet.export.onnx_export import export_model
     from polenet.export.parity import parity_report
 
     skdata = pytest.importorskip("skimage.data")
     torch.manual_seed(0)
-    net = PolePerception.from_config({"pixelnet": PIXELNET}).eval()
+    net = PolePerception.from_config({"pixelnet": cfg}).eval()
     path = export_model(net, tmp_path / "m.onnx")
-    img = np.ascontiguousarray(skdata.astronaut()[::4, ::4, ::-1])  # real photo, BGR, 128x128
+    img = np.ascontiguousarray(skdata.astronaut()[::4, ::4, ::-1])[:size[0], :size[1]]  # real photo, BGR
     report = parity_report(net, path, images=[img])
     # hard masks: a pixel may flip only where the logit is within float error of 0 (the default export,
     # format 2, outputs segment_mask: the PixelNet-gated colour window AND NOT edges)
@@ -176,8 +178,7 @@ def test_runtime_refuses_a_pixel_score_model_without_pole_prob(pixel_score_onnx,
         OnnxModel.load(cut)
 
 
-# -- the U-Net variant (arch "unet") --------------------------------------------------------------
-UNET = {"arch": "unet", "widths": [4, 6, 8], "stride": 2}
+# -- the U-Net variant (arch "unet"; its ONNX parity is test_onnx_parity_with_front_end's) -------------
 
 
 def test_unet_shapes_odd_sizes_and_config_round_trip():
@@ -220,17 +221,3 @@ def test_unet_sees_farther_than_the_dilated_net():
     assert support(dict(UNET, widths=[4, 4, 4, 4])) == 129
     assert support(PIXELNET) <= 16
 
-
-def test_onnx_parity_with_unet_front_end(tmp_path):
-    pytest.importorskip("onnx")
-    from polenet.export.onnx_export import export_model
-    from polenet.export.parity import parity_report
-
-    skdata = pytest.importorskip("skimage.data")
-    torch.manual_seed(0)
-    net = PolePerception.from_config({"pixelnet": UNET}).eval()
-    path = export_model(net, tmp_path / "m.onnx")
-    img = np.ascontiguousarray(skdata.astronaut()[::4, ::4, ::-1])[:127, :125]  # real photo, BGR, odd size
-    report = parity_report(net, path, images=[img])
-    assert report["segment_mask"] <= report["pixels"] * 1e-3, report
-    assert report["scores_max_abs_diff"] < 1e-4
