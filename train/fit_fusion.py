@@ -11,7 +11,10 @@ a copy of the ONNX file with metadata ``stereo_fusion`` (and ``stereo_fusion_fit
 F1), written atomically; the graph is unchanged.
 
     python -m polenet.train.fit_fusion stereo --data datasets/synth-val --data datasets/close-val-8200 \\
-        --out stereo-fused.onnx
+        --out stereo-fused.onnx [--features all]
+
+``--features`` picks the features fitted (default: the five of the shipped files' score; ``all`` adds the
+depth step's three, :mod:`polenet.runtime.depth_step`, measured then for every candidate).
 """
 from __future__ import annotations
 
@@ -25,14 +28,16 @@ import numpy as np
 
 from polenet.atomic import atomic_path
 from polenet.errors import InputError
-from polenet.runtime.fusion import FEATURES, StereoFusion, _logit
+from polenet.runtime.fusion import BASE_FEATURES, FEATURES, StereoFusion, _logit
 
 log = logging.getLogger(__name__)
 
 
-def collect(model: str, datasets: list[str], floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Candidates of every labelled stereo pair: features ``(N, F)``, labels ``(N,)``, segment scores
-    ``(N,)``, and the number of labelled poles."""
+def collect(model: str, datasets: list[str], floor: float, features: tuple[str, ...] = FEATURES
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Candidates of every labelled stereo pair: features ``(N, len(FEATURES))`` (the depth step measured
+    only when ``features`` names it), labels ``(N,)``, segment scores ``(N,)``, and the number of labelled
+    poles."""
     from polenet import Detector
     from polenet.data.dataset import load_dataset
     from polenet.evaluate.matching import box_iou
@@ -41,7 +46,7 @@ def collect(model: str, datasets: list[str], floor: float) -> tuple[np.ndarray, 
 
     # one model load for every pair (the rig goes with each detect call); the collecting fusion measures
     # every candidate down to the floor and keeps its features
-    det = Detector.load(model, fusion=StereoFusion(tuple([0.0] * len(FEATURES)), 0.0, floor))
+    det = Detector.load(model, fusion=StereoFusion(tuple([0.0] * len(features)), 0.0, floor, tuple(features)))
     feats, labels, scores, n_gt = [], [], [], 0
     for path in datasets:
         ds = load_dataset(path)
@@ -122,17 +127,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="the ONNX file to write (a copy with the stereo score)")
     ap.add_argument("--floor", type=float, default=0.3, help="left segments under this are not candidates")
     ap.add_argument("--l2", type=float, default=1.0, help="L2 weight of the logistic regression")
+    ap.add_argument("--features", default=",".join(BASE_FEATURES),
+                    help=f"comma-separated features to fit, or 'all' (default: {','.join(BASE_FEATURES)}, the "
+                         f"shipped files' score; all: {','.join(FEATURES)})")
     args = ap.parse_args(argv)
     if not 0.0 <= args.floor < 1.0:
         ap.error(f"--floor must be in [0, 1), got {args.floor}")
     if not args.l2 >= 0.0:
         ap.error(f"--l2 must be >= 0, got {args.l2}")
+    names = FEATURES if args.features.strip() == "all" else tuple(n.strip() for n in args.features.split(",") if n.strip())
+    if not names or any(n not in FEATURES for n in names) or len(set(names)) != len(names):
+        ap.error(f"--features must be distinct names of {','.join(FEATURES)}, got {args.features!r}")
+    cols = [FEATURES.index(n) for n in names]
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from polenet.runtime.model import OnnxModel
 
     try:
         src = OnnxModel.load(args.model)
-        x, y, seg, n_gt = collect(args.model, args.data, args.floor)
+        x, y, seg, n_gt = collect(args.model, args.data, args.floor, names)
+        x = np.ascontiguousarray(x[:, cols])
         w, b = fit_logistic(x, y, args.l2)
         prob = 1.0 / (1.0 + np.exp(-np.clip(x @ w + b, -60, 60)))
         t_star, f1 = best_f1(prob, y, n_gt)
@@ -141,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         keep = seg >= thr
         tp0, fp0 = float(y[keep].sum()), float((y[keep] == 0).sum())
         f1_0 = 2 * tp0 / max(tp0 + fp0 + n_gt, 1e-9)
-        fusion = StereoFusion(tuple(float(v) for v in w), float(b), float(args.floor))
+        fusion = StereoFusion(tuple(float(v) for v in w), float(b), float(args.floor), names)
         fit = {"data": args.data, "candidates": int(len(y)), "positives": int(y.sum()), "poles": n_gt,
                "l2": args.l2, "f1_segment_score": round(f1_0, 4), "f1_stereo_score": round(f1, 4),
                "source_sha256": src.sha256}
@@ -149,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"polenet fit_fusion: {exc}")
         return 2
-    print(json.dumps({"features": list(FEATURES), "weights": [round(v, 4) for v in w], "bias": round(b, 4), **fit}))
+    print(json.dumps({"features": list(names), "weights": [round(v, 4) for v in w], "bias": round(b, 4), **fit}))
     print(f"wrote {args.out}: F1 on the fitting pairs {f1_0:.3f} (segment score at {thr:.2f}) -> {f1:.3f} (stereo score)")
     return 0
 

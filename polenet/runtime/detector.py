@@ -17,6 +17,7 @@ import numpy as np
 
 from polenet.errors import InputError
 from polenet.imageio import as_bgr, white_level
+from polenet.runtime.depth_step import depth_step
 from polenet.runtime.features import run_perception, score_segments
 from polenet.runtime.fusion import StereoFusion, candidate_features, verified
 from polenet.runtime.merge import merge_collinear
@@ -259,7 +260,11 @@ class Detector:
             if fusion is not None:
                 if not (m is not None and m.diameter_ok is False):
                     # (a diameter outside the spec drops it below, whatever its score: no features kept)
-                    f = candidate_features(score, None if rd is None else seg_r.scores[right_idx[j]], m)
+                    depth = None
+                    if fusion.uses_depth:  # the scene behind the pole, beside its two edges
+                        z = float(m.position[2]) if m is not None and m.position is not None else None
+                        depth = depth_step(ld, left, right, rig, z)
+                    f = candidate_features(score, None if rd is None else seg_r.scores[right_idx[j]], m, depth)
                     score = fusion.probability(f)
                     fused[i] = (score, f)
                     if score < self.threshold:

@@ -17,7 +17,14 @@ Features of a left candidate (``FEATURES``):
 - ``verified``: 1 when the pair was measured in 3D with the diameter inside the spec and the radii
   within ``VERIFY_RADIUS_AGREEMENT`` of each other;
 - ``radius_disagreement``: ``|r_l - r_r| / max(r_l, r_r)`` of the two cameras' radii, clipped to
-  [0, 1]; 1 when either is missing.
+  [0, 1]; 1 when either is missing;
+- ``depth_step_min``, ``depth_step_max``: the smaller and the larger of the relative depth steps beside
+  the segment's two silhouette edges (:mod:`polenet.runtime.depth_step`: ``1 - Z_pole / Z_side``, a
+  free-standing pole has the scene behind it on both sides), 0 where unmeasured;
+- ``depth_sides``: the fraction of the two sides measured (0, 0.5, 1).
+
+A fusion names the features it uses (``features``, stored with its weights): files fitted before the
+depth step (the first five features) are read and run as they were fitted, without measuring it.
 """
 from __future__ import annotations
 
@@ -26,9 +33,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FEATURES", "StereoFusion", "candidate_features", "verified"]
+__all__ = ["FEATURES", "BASE_FEATURES", "DEPTH_FEATURES", "StereoFusion", "candidate_features", "verified"]
 
-FEATURES = ("left_logit", "partner", "partner_logit", "verified", "radius_disagreement")
+FEATURES = ("left_logit", "partner", "partner_logit", "verified", "radius_disagreement",
+            "depth_step_min", "depth_step_max", "depth_sides")
+#: the features of the first stereo score (session 8's files)
+BASE_FEATURES = FEATURES[:5]
+DEPTH_FEATURES = ("depth_step_min", "depth_step_max", "depth_sides")
 #: radii of the two cameras within this fraction of each other: a round pole (the verified feature)
 VERIFY_RADIUS_AGREEMENT = 0.10
 
@@ -44,9 +55,10 @@ def verified(m) -> bool:
     return bool(m is not None and m.measured and m.diameter_ok is True and m.radii_agree(VERIFY_RADIUS_AGREEMENT))
 
 
-def candidate_features(left_score: float, partner_score: float | None, measurement) -> np.ndarray:
+def candidate_features(left_score: float, partner_score: float | None, measurement, depth=None) -> np.ndarray:
     """The ``FEATURES`` vector of one left candidate (``measurement``: its
-    :class:`~polenet.runtime.pole.PoleMeasurement` or ``None``)."""
+    :class:`~polenet.runtime.pole.PoleMeasurement` or ``None``; ``depth``: its
+    :class:`~polenet.runtime.depth_step.DepthStep` or ``None``, unmeasured)."""
     m = measurement
     has = partner_score is not None
     r_l = m.extra.get("radius_left_m") if m is not None else None
@@ -54,36 +66,61 @@ def candidate_features(left_score: float, partner_score: float | None, measureme
     dis = 1.0
     if r_l is not None and r_r is not None and max(r_l, r_r) > 0:
         dis = min(1.0, abs(r_l - r_r) / max(r_l, r_r))
-    return np.array([_logit(left_score), float(has), _logit(partner_score) if has else 0.0, float(verified(m)), dis])
+    sides = [v for v in ((depth.left, depth.right) if depth is not None else ()) if v is not None]
+    return np.array([_logit(left_score), float(has), _logit(partner_score) if has else 0.0, float(verified(m)), dis,
+                     min(sides) if sides else 0.0, max(sides) if sides else 0.0, 0.5 * len(sides)])
 
 
 @dataclass(frozen=True)
 class StereoFusion:
-    """A logistic model over ``FEATURES``.
+    """A logistic model over some of ``FEATURES``.
 
     Attributes:
-        weights: one weight per feature.
+        weights: one weight per used feature.
         bias: the intercept.
         floor: left segments scoring under this are not candidates (not measured, not listed).
+        features: the names of the features used, in the order of ``weights``; ``None``: all of
+            ``FEATURES`` for as many weights, or ``BASE_FEATURES`` for five.
     """
 
     weights: tuple[float, ...]
     bias: float
     floor: float
+    features: tuple[str, ...] | None = None
 
     def __post_init__(self):
-        if len(self.weights) != len(FEATURES):
-            raise ValueError(f"stereo_fusion needs {len(FEATURES)} weights ({', '.join(FEATURES)}), "
-                             f"got {len(self.weights)}")
+        names = self.features
+        if names is None:
+            by_count = {len(FEATURES): FEATURES, len(BASE_FEATURES): BASE_FEATURES}
+            if len(self.weights) not in by_count:
+                raise ValueError(f"stereo_fusion needs {len(FEATURES)} weights ({', '.join(FEATURES)}) or "
+                                 f"{len(BASE_FEATURES)}, got {len(self.weights)}")
+            names = by_count[len(self.weights)]
+        names = tuple(str(n) for n in names)
+        unknown = [n for n in names if n not in FEATURES]
+        if unknown or len(set(names)) != len(names) or not names:
+            raise ValueError(f"stereo_fusion features must be distinct names of {list(FEATURES)}, got {list(names)}")
+        if len(self.weights) != len(names):
+            raise ValueError(f"stereo_fusion has {len(self.weights)} weights for {len(names)} features")
+        object.__setattr__(self, "features", names)
         if not (np.all(np.isfinite(self.weights)) and np.isfinite(self.bias) and 0.0 <= self.floor < 1.0):
             raise ValueError("stereo_fusion weights and bias must be finite, floor in [0, 1)")
 
+    @property
+    def uses_depth(self) -> bool:
+        """Whether the fusion reads the depth step (the detector measures it only then)."""
+        return any(n in DEPTH_FEATURES for n in self.features)
+
     def probability(self, features: np.ndarray) -> float:
-        z = float(np.dot(self.weights, features) + self.bias)
+        """The fused probability of a full ``FEATURES`` vector (:func:`candidate_features`)."""
+        x = np.asarray(features, np.float64)
+        if len(x) != len(FEATURES):
+            raise ValueError(f"expected the {len(FEATURES)} FEATURES, got {len(x)} values")
+        z = float(np.dot(self.weights, x[[FEATURES.index(n) for n in self.features]]) + self.bias)
         return float(1.0 / (1.0 + np.exp(-np.clip(z, -60.0, 60.0))))
 
     def to_json(self) -> str:
-        return json.dumps({"features": list(FEATURES), "weights": [float(w) for w in self.weights],
+        return json.dumps({"features": list(self.features), "weights": [float(w) for w in self.weights],
                            "bias": float(self.bias), "floor": float(self.floor)})
 
     @classmethod
@@ -92,6 +129,7 @@ class StereoFusion:
         it is not one this runtime reads."""
         if isinstance(value, str):
             value = json.loads(value)
-        if not isinstance(value, dict) or list(value.get("features", [])) != list(FEATURES):
-            raise ValueError(f"stereo_fusion metadata must name the features {list(FEATURES)}")
-        return cls(tuple(float(w) for w in value["weights"]), float(value["bias"]), float(value["floor"]))
+        if not isinstance(value, dict) or not isinstance(value.get("features"), list):
+            raise ValueError(f"stereo_fusion metadata must name its features (of {list(FEATURES)})")
+        return cls(tuple(float(w) for w in value["weights"]), float(value["bias"]), float(value["floor"]),
+                   tuple(value["features"]))

@@ -1006,6 +1006,77 @@ class TextureAxis(NamedTuple):
     #: not divided by their number (overlapping windows: correlated errors)
 
 
+def match_along_epipolar(uv: np.ndarray, left_image: np.ndarray, right_image: np.ndarray, rig: StereoRig,
+                         near: float, far: float, half_h: int, half_w: int,
+                         min_ncc: float = _TEXTURE_MIN_NCC, min_margin: float = _TEXTURE_MIN_MARGIN) -> np.ndarray:
+    """Left pixels matched into the right image along their epipolar segments (depths ``near`` .. ``far``).
+
+    Each ``(2 half_h + 1) x (2 half_w + 1)`` left window is correlated (``cv2.TM_CCOEFF_NORMED``) with the
+    right image sampled along the segment between the projections of the pixel's ray at ``near`` and
+    ``far`` metres (all strips in one ``cv2.remap``); the best shift is refined by a parabola. A sample is
+    refused (NaN) when its window is flat (grey standard deviation under 2 levels), its best correlation
+    is under ``min_ncc`` or at an end of the segment, a second peak 3 px or more away comes within
+    ``min_margin`` of it, or its segment is shorter than 2 px or longer than 400 px.
+
+    Returns:
+        ``(N, 2)`` float64 right pixels, NaN where refused.
+    """
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    right_uv = np.full((len(uv), 2), np.nan)
+    if not len(uv):
+        return right_uv
+    rays = np.c_[_undistort(uv, rig.K1, rig.D1), np.ones(len(uv))]
+    rvec = cv2.Rodrigues(rig.R)[0]
+    ends = np.concatenate([rays * near, rays * far])
+    proj, _ = cv2.projectPoints(ends.reshape(-1, 1, 3), rvec, rig.T, rig.K2, rig.D2)
+    proj = proj.reshape(2, len(uv), 2)
+    dy, dx = np.mgrid[-half_h:half_h + 1, -half_w:half_w + 1].astype(np.float32)
+    a_all, b_all = proj[0], proj[1]
+    lengths = np.linalg.norm(b_all - a_all, axis=1)
+    usable = (lengths >= 2.0) & (lengths <= 400.0)
+    if not usable.any():
+        return right_uv
+    idx = np.flatnonzero(usable)
+    e = (b_all[idx] - a_all[idx]) / lengths[idx, None]
+    nrm = np.stack([-e[:, 1], e[:, 0]], 1)
+    # every sample's strip along its epipolar segment, in one remap: strip k, column j is the point
+    # a_k + (j - half_w) e_k, its rows across the segment; shorter segments are padded at their far end
+    n_cols = int(math.ceil(float(lengths[idx].max()))) + 2 * half_w + 1
+    steps = np.arange(n_cols, dtype=np.float32) - half_w
+    rows_off = np.arange(-half_h, half_h + 1, dtype=np.float32)
+    a = a_all[idx].astype(np.float32)
+    mx = (a[:, 0, None, None] + steps[None, None, :] * e[:, 0, None, None] + rows_off[None, :, None] * nrm[:, 0, None, None])
+    my = (a[:, 1, None, None] + steps[None, None, :] * e[:, 1, None, None] + rows_off[None, :, None] * nrm[:, 1, None, None])
+    k_h = 2 * half_h + 1
+    px = (uv[idx, 0, None, None] + dx[None]).astype(np.float32).reshape(-1, dx.shape[1])
+    py = (uv[idx, 1, None, None] + dy[None]).astype(np.float32).reshape(-1, dx.shape[1])
+    # only the crops that the samples read are made grey (the images may be BGR)
+    r_crop, (rx0, ry0) = _grey_crop(right_image, mx, my)
+    l_crop, (lx0, ly0) = _grey_crop(left_image, px, py)
+    strips = cv2.remap(r_crop, (mx - rx0).reshape(-1, n_cols).astype(np.float32),
+                       (my - ry0).reshape(-1, n_cols).astype(np.float32), cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE).reshape(len(idx), k_h, n_cols)
+    patches = cv2.remap(l_crop, px - lx0, py - ly0, cv2.INTER_LINEAR).reshape(len(idx), k_h, -1)
+    textured = patches.reshape(len(idx), -1).std(1) >= 2.0
+    for q, k in enumerate(idx):
+        if not textured[q]:
+            continue
+        valid = int(math.ceil(float(lengths[k]))) + 1           # shifts inside this sample's own segment
+        score = cv2.matchTemplate(strips[q, :, :valid + 2 * half_w], patches[q], cv2.TM_CCOEFF_NORMED)[0]
+        j = int(np.argmax(score))
+        best = float(score[j])
+        if best < min_ncc or j == 0 or j == len(score) - 1:
+            continue
+        second = max(float(score[:max(j - 2, 0)].max(initial=-1.0)), float(score[j + 3:].max(initial=-1.0)))
+        if second > best - min_margin:
+            continue
+        cm, cp = float(score[j - 1]), float(score[j + 1])
+        den = cm - 2.0 * best + cp
+        off = 0.5 * (cm - cp) / den if den < 0 else 0.0
+        right_uv[k] = a_all[k] + (j + float(np.clip(off, -0.5, 0.5))) * e[q]
+    return right_uv
+
+
 def texture_axis(seg: PoleSegment2D, left_image: np.ndarray, right_image: np.ndarray, rig: StereoRig,
                  depth_m: float) -> "TextureAxis | None":
     """The pole's 3D direction from its surface texture: points along the image axis matched in the right image.
@@ -1056,57 +1127,8 @@ def texture_axis(seg: PoleSegment2D, left_image: np.ndarray, right_image: np.nda
     uv = np.stack([us, vs], 1)[inside]
     if len(uv) < _TEXTURE_MIN_POINTS:
         return None
-    rays = np.c_[_undistort(uv, rig.K1, rig.D1), np.ones(len(uv))]
-    rvec = cv2.Rodrigues(rig.R)[0]
     near, far = depth_m * (1.0 - _TEXTURE_SEARCH), depth_m * (1.0 + _TEXTURE_SEARCH)
-    ends = np.concatenate([rays * near, rays * far])
-    proj, _ = cv2.projectPoints(ends.reshape(-1, 1, 3), rvec, rig.T, rig.K2, rig.D2)
-    proj = proj.reshape(2, len(uv), 2)
-    dy, dx = np.mgrid[-half_h:half_h + 1, -half_w:half_w + 1].astype(np.float32)
-    right_uv = np.full((len(uv), 2), np.nan)
-    a_all, b_all = proj[0], proj[1]
-    lengths = np.linalg.norm(b_all - a_all, axis=1)
-    usable = (lengths >= 2.0) & (lengths <= 400.0)
-    if usable.sum() < _TEXTURE_MIN_POINTS:
-        return None
-    idx = np.flatnonzero(usable)
-    e = (b_all[idx] - a_all[idx]) / lengths[idx, None]
-    nrm = np.stack([-e[:, 1], e[:, 0]], 1)
-    # every sample's strip along its epipolar segment, in one remap: strip k, column j is the point
-    # a_k + (j - half_w) e_k, its rows across the segment; shorter segments are padded at their far end
-    n_cols = int(math.ceil(float(lengths[idx].max()))) + 2 * half_w + 1
-    steps = np.arange(n_cols, dtype=np.float32) - half_w
-    rows_off = np.arange(-half_h, half_h + 1, dtype=np.float32)
-    a = a_all[idx].astype(np.float32)
-    mx = (a[:, 0, None, None] + steps[None, None, :] * e[:, 0, None, None] + rows_off[None, :, None] * nrm[:, 0, None, None])
-    my = (a[:, 1, None, None] + steps[None, None, :] * e[:, 1, None, None] + rows_off[None, :, None] * nrm[:, 1, None, None])
-    k_h = 2 * half_h + 1
-    px = (uv[idx, 0, None, None] + dx[None]).astype(np.float32).reshape(-1, dx.shape[1])
-    py = (uv[idx, 1, None, None] + dy[None]).astype(np.float32).reshape(-1, dx.shape[1])
-    # only the crops that the samples read are made grey (the images may be BGR)
-    r_crop, (rx0, ry0) = _grey_crop(right_image, mx, my)
-    l_crop, (lx0, ly0) = _grey_crop(left_image, px, py)
-    strips = cv2.remap(r_crop, (mx - rx0).reshape(-1, n_cols).astype(np.float32),
-                       (my - ry0).reshape(-1, n_cols).astype(np.float32), cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE).reshape(len(idx), k_h, n_cols)
-    patches = cv2.remap(l_crop, px - lx0, py - ly0, cv2.INTER_LINEAR).reshape(len(idx), k_h, -1)
-    textured = patches.reshape(len(idx), -1).std(1) >= 2.0
-    for q, k in enumerate(idx):
-        if not textured[q]:
-            continue
-        valid = int(math.ceil(float(lengths[k]))) + 1           # shifts inside this sample's own segment
-        score = cv2.matchTemplate(strips[q, :, :valid + 2 * half_w], patches[q], cv2.TM_CCOEFF_NORMED)[0]
-        j = int(np.argmax(score))
-        best = float(score[j])
-        if best < _TEXTURE_MIN_NCC or j == 0 or j == len(score) - 1:
-            continue
-        second = max(float(score[:max(j - 2, 0)].max(initial=-1.0)), float(score[j + 3:].max(initial=-1.0)))
-        if second > best - _TEXTURE_MIN_MARGIN:
-            continue
-        cm, cp = float(score[j - 1]), float(score[j + 1])
-        den = cm - 2.0 * best + cp
-        off = 0.5 * (cm - cp) / den if den < 0 else 0.0
-        right_uv[k] = a_all[k] + (j + float(np.clip(off, -0.5, 0.5))) * e[q]
+    right_uv = match_along_epipolar(uv, left_image, right_image, rig, near, far, half_h, half_w)
     good = np.all(np.isfinite(right_uv), 1)
     if good.sum() < _TEXTURE_MIN_POINTS:
         return None

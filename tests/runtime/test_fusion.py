@@ -10,7 +10,7 @@ import pytest
 from polenet import Detector, StereoRig
 from polenet.errors import InputError
 from polenet.runtime.demo import write_demo_pair
-from polenet.runtime.fusion import FEATURES, StereoFusion
+from polenet.runtime.fusion import BASE_FEATURES, FEATURES, StereoFusion
 from polenet.runtime.model import OnnxModel
 from polenet.train.fit_fusion import best_f1, fit_logistic
 
@@ -33,8 +33,20 @@ def test_fusion_validates_and_round_trips():
     with pytest.raises(ValueError, match="finite"):
         StereoFusion((float("nan"),) + (0.0,) * 4, 0.0, 0.3)
     with pytest.raises(ValueError, match="features"):
-        StereoFusion.from_metadata({"features": ["left_logit"], "weights": [1.0], "bias": 0.0, "floor": 0.3})
+        StereoFusion.from_metadata({"features": ["colour"], "weights": [1.0], "bias": 0.0, "floor": 0.3})
+    with pytest.raises(ValueError, match="features"):
+        StereoFusion.from_metadata({"weights": [1.0], "bias": 0.0, "floor": 0.3})
     assert f.probability(np.zeros(len(FEATURES))) == pytest.approx(1 / (1 + np.exp(0.5)))
+    # five weights are session 8's features; a fusion names what it uses and reads only those
+    assert f.features == BASE_FEATURES and not f.uses_depth
+    sub = StereoFusion.from_metadata({"features": ["depth_sides", "left_logit"], "weights": [2.0, 1.0],
+                                      "bias": 0.0, "floor": 0.3})
+    assert sub.uses_depth and StereoFusion.from_metadata(sub.to_json()) == sub
+    x = np.zeros(len(FEATURES))
+    x[FEATURES.index("left_logit")], x[FEATURES.index("depth_sides")] = 0.5, 1.0
+    assert sub.probability(x) == pytest.approx(1 / (1 + np.exp(-2.5)))
+    with pytest.raises(ValueError, match="FEATURES"):
+        sub.probability(np.zeros(2))
 
 
 def test_collected_features_are_the_pairs(demo):
@@ -52,6 +64,12 @@ def test_collected_features_are_the_pairs(demo):
     assert 1 / (1 + np.exp(-f["left_logit"])) == pytest.approx(raw[tuple(pole.bbox)], abs=1e-4)
     assert f["partner"] == 1 and f["partner_logit"] > 0 and f["verified"] == 1
     assert 0 <= f["radius_disagreement"] <= 0.1
+    # the demo pole stands against the sky: nothing beside it to correlate, no depth step (not a zero one)
+    assert f["depth_sides"] == 0 and f["depth_step_min"] == 0 == f["depth_step_max"]
+    # a fusion without the depth features does not measure them
+    legacy = Detector.load("stereo", rig=rig, fusion=StereoFusion((0.0,) * len(BASE_FEATURES), 0.0, 0.3))
+    lf = [c.features for c in legacy.detect(left, right, keep_all=True).candidates if c.features is not None]
+    assert lf and all(v[FEATURES.index("depth_sides")] == 0 for v in lf)
     # a photo (no right image) never uses the stereo score
     mono = det.detect(left, None, keep_all=True)
     assert all(c.features is None for c in mono.candidates)
@@ -139,6 +157,9 @@ def test_fit_fusion_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["stereo", "--data", str(tmp_path), "--out", str(out), "--floor", "1.5"])
     assert "--floor must be in [0, 1)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["stereo", "--data", str(tmp_path), "--out", str(out), "--features", "left_logit,colour"])
+    assert "--features must be distinct names" in capsys.readouterr().err
     assert not out.exists()  # nothing half-written
 
 
@@ -163,6 +184,12 @@ def test_fit_fusion_end_to_end_on_rendered_pairs(tmp_path, capsys):
     assert {k: v for k, v in new.metadata.items() if not k.startswith("stereo_fusion")} == same
     a, b = onnx.load(str(Path(src.path))), onnx.load(str(out))
     assert a.graph.SerializeToString() == b.graph.SerializeToString()
+    assert fusion.features == BASE_FEATURES  # the default fit: the shipped files' five features
+    # --features all adds the depth step's three, which the file then names and the Detector measures
+    deep = tmp_path / "deep.onnx"
+    assert main(["stereo", "--data", str(data), "--out", str(deep), "--features", "all"]) == 0
+    d = StereoFusion.from_metadata(OnnxModel.load(str(deep)).metadata["stereo_fusion"])
+    assert d.features == FEATURES and d.uses_depth and Detector.load(str(deep)).fusion == d
 
 
 def test_unmeasured_candidates_share_the_stereo_scale(demo):
