@@ -21,12 +21,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 
-from polenet.atomic import atomic_path
 from polenet.errors import InputError
 from polenet.runtime.fusion import BASE_FEATURES, FEATURES, StereoFusion, _logit
 
@@ -107,17 +105,9 @@ def best_f1(prob: np.ndarray, y: np.ndarray, n_gt: int) -> tuple[float, float]:
 
 
 def write_model(src: Path, out: Path, fusion: StereoFusion, fit: dict) -> None:
-    import onnx
+    from polenet.export.metadata import rewrite_metadata
 
-    model = onnx.load(os.fspath(src))
-    keep = [(p.key, p.value) for p in model.metadata_props if p.key not in ("stereo_fusion", "stereo_fusion_fit")]
-    del model.metadata_props[:]
-    for k, v in keep + [("stereo_fusion", fusion.to_json()), ("stereo_fusion_fit", json.dumps(fit))]:
-        e = model.metadata_props.add()
-        e.key, e.value = k, v
-    onnx.checker.check_model(model)
-    with atomic_path(out) as tmp:
-        onnx.save_model(model, os.fspath(tmp))
+    rewrite_metadata(src, out, {"stereo_fusion": fusion.to_json(), "stereo_fusion_fit": json.dumps(fit)})
 
 
 def main(argv: list[str] | None = None) -> int:

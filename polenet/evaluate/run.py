@@ -644,6 +644,8 @@ def evaluate_model(model: str, dataset, bins: Sequence[tuple[float, float]] = M.
             info = {"name": getattr(det, "model_name", model), "threshold": getattr(det, "threshold", None),
                     "verify_threshold": getattr(det, "verify_threshold", None),
                     "stereo_score": getattr(det, "fusion", None) is not None,
+                    "exposure": (json.loads(det.exposure.to_json()) if getattr(det, "exposure", None) is not None
+                                 else None),
                     "sha256": getattr(det, "sha256", None) or getattr(getattr(det, "model", None), "sha256", None),
                     "bounds": hsv_bounds_of(det)}
         truth = read_truth(Path(item.path).parent / "truth.json") if item.is_pair else None

@@ -18,6 +18,7 @@ import numpy as np
 from polenet.errors import InputError
 from polenet.imageio import as_bgr, white_level
 from polenet.runtime.depth_step import depth_step
+from polenet.runtime.exposure import Exposure
 from polenet.runtime.features import run_perception, score_segments
 from polenet.runtime.fusion import StereoFusion, candidate_features, verified
 from polenet.runtime.merge import merge_collinear
@@ -98,11 +99,15 @@ class Detector:
             scoring at least its ``floor`` is measured, its ``score`` is the fused probability, the
             decision threshold applies to that, and the stored verification is off. A
             ``verify_threshold`` given here turns the model's stored fusion off.
+        exposure: the input's exposure normalisation (:mod:`polenet.runtime.exposure`): ``"model"``
+            (default) takes the model's metadata ``exposure`` where it has one; ``None`` turns it off; or
+            an :class:`~polenet.runtime.exposure.Exposure`. One gain per pair (the left image's), on the
+            network's input only.
     """
 
     def __init__(self, model: OnnxModel, rig: StereoRig | None = None, spec: PoleSpec | None = None,
                  threshold: float | None = None, sigma_px: float = 0.25, verify_threshold: float | None = None,
-                 merge: bool = True, partner_threshold: float | None = None, fusion="model"):
+                 merge: bool = True, partner_threshold: float | None = None, fusion="model", exposure="model"):
         self.model = model
         self.merge = bool(merge)
         self.rig = rig
@@ -127,6 +132,16 @@ class Detector:
         if fusion is not None and not isinstance(fusion, StereoFusion):
             raise ValueError(f"fusion must be 'model', None or a StereoFusion, got {fusion!r}")
         self.fusion = fusion
+        if isinstance(exposure, str) and exposure == "model":
+            exposure = meta.get("exposure")
+            if exposure is not None:
+                try:
+                    exposure = Exposure.from_metadata(exposure)
+                except (ValueError, TypeError) as exc:
+                    raise InputError(model.path, f"unreadable exposure metadata: {exc}") from None
+        if exposure is not None and not isinstance(exposure, Exposure):
+            raise ValueError(f"exposure must be 'model', None or an Exposure, got {exposure!r}")
+        self.exposure = exposure
         if fusion is not None:  # the fused score is the whole stereo decision
             self.verify_threshold = self.threshold
             self.partner_threshold = min(self.partner_threshold, fusion.floor)
@@ -142,14 +157,14 @@ class Detector:
     def load(cls, model: str | os.PathLike | None = None, rig: StereoRig | None = None,
              spec: PoleSpec | str | os.PathLike | None = None, threshold: float | None = None,
              threads: int = 2, verify_threshold: float | None = None, merge: bool = True,
-             partner_threshold: float | None = None, fusion="model") -> "Detector":
+             partner_threshold: float | None = None, fusion="model", exposure="model") -> "Detector":
         """Load an exported ONNX model (a file, or a shipped name: ``stereo``, ``photos``, ``hand-tuned``;
         ``None``: ``stereo``)."""
         if spec is not None and not isinstance(spec, PoleSpec):
             spec = load_spec(spec)
         return cls(OnnxModel.load(model, threads=threads), rig=rig, spec=spec, threshold=threshold,
                    verify_threshold=verify_threshold, merge=merge, partner_threshold=partner_threshold,
-                   fusion=fusion)
+                   fusion=fusion, exposure=exposure)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -164,12 +179,13 @@ class Detector:
     def segments(self, images: list[np.ndarray], wl: float) -> list[_Segments]:
         """Classified segments of images of one size (one batch through the model)."""
         h, w = images[0].shape[:2]
+        gain = self.exposure.gain(images[0], wl) if self.exposure is not None else 1.0  # the left image's
         scale = 1.0
         if self.max_side and max(h, w) > self.max_side:
             scale = self.max_side / max(h, w)
             size = (max(8, round(w * scale)), max(8, round(h * scale)))
             images = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in images]
-        outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",))
+        outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",), gain=gain)
         result = []
         for o in outs:
             labels, stats = o["labels"], o["stats"]

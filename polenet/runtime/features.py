@@ -130,7 +130,7 @@ FORMAT_MAPS = {"1": MAP_OUTPUTS, "2": ("segment_mask",)}
 
 
 def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_k: int = 16,
-                   min_area: int = 50, maps: tuple[str, ...] | None = None) -> list[dict]:
+                   min_area: int = 50, maps: tuple[str, ...] | None = None, gain: float = 1.0) -> list[dict]:
     """Run an exported polenet model on images of one size (e.g. a stereo pair, as one batch).
 
     Args:
@@ -139,6 +139,8 @@ def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_
         images_bgr: ``(H, W, 3)`` BGR uint8/uint16 arrays, all of the same size.
         white_level: full scale of the raw values (:func:`polenet.imageio.white_level`).
         top_k, min_area: as in the model's metadata (``top_k``, ``min_area``).
+        gain: the images' values are multiplied by this and clipped to ``white_level`` before the graph
+            (:mod:`polenet.runtime.exposure`; 1 leaves them as they are).
         maps: the pixel maps to return (``segment_mask`` is always returned); ``None``: every map the
             file outputs (all five of :data:`MAP_OUTPUTS` in a format-1 file, ``segment_mask`` alone in
             a format-2 one). The detector asks for ``("segment_mask",)``. Asking a format-1 file for
@@ -181,6 +183,11 @@ def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_
     if len(shapes) != 1 or len(next(iter(shapes))) != 3 or next(iter(shapes))[2] != 3:
         raise ValueError(f"images must all be (H, W, 3) of one size, got shapes {sorted(shapes)}")
     batch = np.stack([im.astype(np.float32) for im in images_bgr])  # (B, H, W, 3)
+    if gain != 1.0:
+        if not (np.isfinite(gain) and gain > 0):
+            raise ValueError(f"gain must be a positive number, got {gain}")
+        np.multiply(batch, np.float32(gain), out=batch)
+        np.minimum(batch, np.float32(white_level), out=batch)
     wl = np.array([white_level], np.float32)
     outs = session.run(list(names), {"image": batch, "white_level": wl,
                                      "features": np.zeros((0, n_features), np.float32)})
