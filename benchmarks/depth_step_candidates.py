@@ -15,10 +15,8 @@ import time
 
 import numpy as np
 
-from polenet.data.dataset import load_dataset
 from polenet.evaluate.matching import box_iou
-from polenet.evaluate.run import _RigCache
-from polenet.imageio import read_image
+from polenet.evaluate.run import labelled_pairs
 from polenet.runtime.depth_step import depth_step
 from polenet.runtime.detector import Detector
 from polenet.runtime.pole import describe_segment
@@ -31,17 +29,10 @@ def main() -> None:
     ap.add_argument("--min-score", type=float, default=0.1)
     ap.add_argument("--split", type=float, default=0.15, help="step that the summary splits at")
     args = ap.parse_args()
-    ds = load_dataset(args.dataset)
     det = Detector.load(args.model)
-    cache = _RigCache(args.model, ds.root)
     rows, ms = {True: [], False: []}, []
-    for item in ds:
-        rig, _ = cache.rig_for(item)
-        if rig is None or item.right_path is None:
-            continue
-        left, right = read_image(item.path), read_image(item.right_path)
+    for _, rig, left, right, gts in labelled_pairs(args.dataset, args.model):
         res = det.detect(left, right, rig=rig, keep_all=True)
-        gts = [list(i.bbox) for i in item.instances if i.category == "pole"]
         for c in res.candidates:
             if c.score < args.min_score:
                 continue

@@ -16,10 +16,8 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 
-from polenet.data.dataset import load_dataset
 from polenet.evaluate.matching import box_iou
-from polenet.evaluate.run import _RigCache
-from polenet.imageio import read_image
+from polenet.evaluate.run import labelled_pairs
 from polenet.runtime.detector import Detector
 
 
@@ -34,17 +32,11 @@ def main() -> None:
     floor = det.fusion.floor if det.fusion is not None else det.threshold
     total = Counter()
     for path in args.datasets:
-        ds = load_dataset(path)
-        cache = _RigCache(args.model, ds.root)
         counts = Counter()
-        for item in ds:
-            rig, _ = cache.rig_for(item)
-            if rig is None or item.right_path is None:
-                continue
-            left, right = read_image(item.path), read_image(item.right_path)
+        for item, rig, left, right, gts in labelled_pairs(path, args.model):
             res = det.detect(left, right, rig=rig, keep_all=True)
             raw = {tuple(c.bbox): c.score for c in plain.detect(left, right, rig=rig, keep_all=True).candidates}
-            for g in (list(i.bbox) for i in item.instances if i.category == "pole"):
+            for g in gts:
                 if any(box_iou(g, p.left.bbox) >= 0.5 for p in res.poles):
                     counts["found"] += 1
                     continue

@@ -37,26 +37,17 @@ def collect(model: str, datasets: list[str], floor: float, features: tuple[str, 
     only when ``features`` names it), labels ``(N,)``, segment scores ``(N,)``, and the number of labelled
     poles."""
     from polenet import Detector
-    from polenet.data.dataset import load_dataset
     from polenet.evaluate.matching import box_iou
-    from polenet.evaluate.run import _RigCache
-    from polenet.imageio import read_image
+    from polenet.evaluate.run import labelled_pairs
 
     # one model load for every pair (the rig goes with each detect call); the collecting fusion measures
     # every candidate down to the floor and keeps its features
     det = Detector.load(model, fusion=StereoFusion(tuple([0.0] * len(features)), 0.0, floor, tuple(features)))
     feats, labels, scores, n_gt = [], [], [], 0
     for path in datasets:
-        ds = load_dataset(path)
-        cache = _RigCache(model, Path(ds.root))
-        for item in ds:
-            rig, _ = cache.rig_for(item)
-            if rig is None or item.right_path is None:
-                continue
-            gt = [list(i.bbox) for i in item.instances if i.category == "pole"]
+        for item, rig, left, right, gt in labelled_pairs(path, model):
             n_gt += len(gt)
-            res = det.detect(read_image(item.path), read_image(item.right_path), rig=rig, keep_all=True,
-                             left_path=item.path, right_path=item.right_path)
+            res = det.detect(left, right, rig=rig, keep_all=True, left_path=item.path, right_path=item.right_path)
             cands = [c for c in res.candidates or [] if c.features is not None]
             cands.sort(key=lambda c: -float(np.asarray(c.features)[0]))
             free = list(range(len(gt)))

@@ -527,6 +527,23 @@ class _RigCache:
         return self._det
 
 
+def labelled_pairs(dataset, model: str = "stereo"):
+    """The labelled stereo pairs of a dataset (a folder or a loaded one) that have a rig: per pair
+    ``(item, rig, left, right, pole_boxes)``, the images read (``polenet.imageio.read_image``) and the
+    labelled pole boxes ``[x0, y0, x1, y1]``; items without a right image or a calibration are left out."""
+    from polenet.data.dataset import load_dataset
+    from polenet.imageio import read_image
+
+    ds = load_dataset(dataset) if isinstance(dataset, (str, os.PathLike)) else dataset
+    cache = _RigCache(model, Path(ds.root))
+    for item in ds:
+        rig, _ = cache.rig_for(item)
+        if rig is None or item.right_path is None:
+            continue
+        boxes = [list(i.bbox) for i in item.instances if i.category == "pole"]
+        yield item, rig, read_image(item.path), read_image(item.right_path), boxes
+
+
 @dataclass
 class ModelEval:
     """All of one model's figures on one dataset."""
