@@ -66,10 +66,11 @@ def perception_from_onnx(model) -> tuple["object", dict]:
 def check_parity(net, model, images: list[np.ndarray] | None = None) -> dict:
     """The rebuilt network against the file; ``InputError`` when they differ."""
     from polenet.export.parity import parity_report
+    from polenet.imageio import white_level
 
     reports = [parity_report(net, model.path)]
     for im in images or []:
-        reports.append(parity_report(net, model.path, [im], 255.0 if im.dtype == np.uint8 else 65535.0))
+        reports.append(parity_report(net, model.path, [im], white_level(im)))
     for r in reports:
         mism = {k: v for k, v in r.items() if k not in ("pixels",) and not k.endswith("_diff") and v}
         if mism or r["scores_max_abs_diff"] > 1e-4 or r.get("pole_prob_max_abs_diff", 0.0) > 1e-4:

@@ -117,7 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args.l2 >= 0.0:
         ap.error(f"--l2 must be >= 0, got {args.l2}")
     names = FEATURES if args.features.strip() == "all" else tuple(n.strip() for n in args.features.split(",") if n.strip())
-    if not names or any(n not in FEATURES for n in names) or len(set(names)) != len(names):
+    try:  # the fusion's own check of its feature names
+        StereoFusion((0.0,) * len(names), 0.0, args.floor, names)
+    except ValueError:
         ap.error(f"--features must be distinct names of {','.join(FEATURES)}, got {args.features!r}")
     cols = [FEATURES.index(n) for n in names]
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

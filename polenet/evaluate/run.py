@@ -17,7 +17,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -661,7 +661,7 @@ def evaluate_model(model: str, dataset, bins: Sequence[tuple[float, float]] = M.
             info = {"name": getattr(det, "model_name", model), "threshold": getattr(det, "threshold", None),
                     "verify_threshold": getattr(det, "verify_threshold", None),
                     "stereo_score": getattr(det, "fusion", None) is not None,
-                    "exposure": (json.loads(det.exposure.to_json()) if getattr(det, "exposure", None) is not None
+                    "exposure": (asdict(det.exposure) if getattr(det, "exposure", None) is not None
                                  else None),
                     "sha256": getattr(det, "sha256", None) or getattr(getattr(det, "model", None), "sha256", None),
                     "bounds": hsv_bounds_of(det)}

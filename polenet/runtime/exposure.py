@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 
 import cv2
 import numpy as np
@@ -71,8 +71,7 @@ class Exposure:
         return float(np.clip((self.target / med) ** self.power, self.min_gain, self.max_gain))
 
     def to_json(self) -> str:
-        return json.dumps({"target": self.target, "power": self.power, "min_gain": self.min_gain,
-                           "max_gain": self.max_gain})
+        return json.dumps(asdict(self))
 
     @classmethod
     def from_metadata(cls, value) -> "Exposure":
@@ -81,7 +80,7 @@ class Exposure:
             value = json.loads(value)
         if not isinstance(value, dict) or "target" not in value:
             raise ValueError("exposure metadata must be an object with a target")
-        unknown = set(value) - {"target", "power", "min_gain", "max_gain"}
+        unknown = set(value) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"exposure metadata has unknown keys {sorted(unknown)}")
         return cls(**{k: float(v) for k, v in value.items()})
