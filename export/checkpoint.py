@@ -90,4 +90,12 @@ def load_perception(source: str | os.PathLike) -> tuple[PolePerception, dict]:
         "max_side": extra.get("max_side"),
         "source": path.name,
     }
+    if extra.get("exposure") is not None:
+        # the input's exposure rule it was trained with: the runtime must apply the same (metadata ``exposure``)
+        from polenet.runtime.exposure import Exposure
+
+        try:
+            meta["exposure"] = Exposure.from_metadata(extra["exposure"]).to_json()
+        except ValueError as exc:
+            raise InputError(path, f"checkpoint's exposure rule is unreadable: {exc}") from None
     return net.eval(), meta

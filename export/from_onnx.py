@@ -87,7 +87,7 @@ def write_checkpoint(net, meta: dict, out: str | os.PathLike, source: str) -> No
             "state_dict": {f"net.{k}": v.detach().clone() for k, v in net.state_dict().items()},
             "polenet": {"net_config": net.config(), "threshold": float(net.decision_threshold),
                         "data_hash": meta.get("data_hash", ""), "max_side": meta.get("max_side"),
-                        "from_onnx": source}}
+                        "from_onnx": source, "exposure": meta.get("exposure")}}
     with atomic_path(Path(out)) as tmp:
         torch.save(ckpt, os.fspath(tmp))
 

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from polenet.errors import InputError
 from polenet.imageio import read_image, white_level
+from polenet.runtime.exposure import Exposure
 
 log = logging.getLogger(__name__)
 
@@ -38,13 +39,19 @@ class PoleImages(Dataset):
             vertical: a strip keeps a pole whole at a fraction of the pixels); the strip is centred on a
             labelled pole with probability ``pole_bias``, else placed at random. ``None``: whole images.
         seed: seed of the strip positions and of the augmentation.
+        exposure: the runtime's exposure normalisation (:class:`polenet.runtime.exposure.Exposure`),
+            applied to each image after its augmentation and before its strip is cut, with the gain of
+            the whole image, as :class:`polenet.runtime.detector.Detector` applies it to the left image
+            of a pair: a network trained with it sees what the runtime gives it. ``None``: none.
         augment: photometric and flip augmentation of each access (:func:`augment_image`; keys of
             :data:`AUGMENT_DEFAULTS`, ``{}`` for all defaults); ``None``: none (validation).
     """
 
     def __init__(self, items: list, max_side: int | None = None, crop_width: int | None = None,
-                 pole_bias: float = 0.7, seed: int = 0, augment: dict | None = None):
+                 pole_bias: float = 0.7, seed: int = 0, augment: dict | None = None,
+                 exposure: Exposure | None = None):
         self.crop_width = crop_width
+        self.exposure = exposure
         self.pole_bias = pole_bias
         self._rng = np.random.default_rng(seed)
         if augment is not None:
@@ -66,10 +73,15 @@ class PoleImages(Dataset):
         return len(self.items)
 
     def __getitem__(self, idx: int) -> dict:
-        item = self._crop(self.plain(idx))
+        item = self.plain(idx)
+        if self.augment is None and self.exposure is None:
+            return self._crop(item)
+        if self.exposure is None:  # the order of the runs before the exposure option (strip, then augmentation)
+            return augment_image(self._crop(item), self.augment, self._rng)
+        # the gain is the whole image's, as at run time: augment the whole image, normalise, then cut the strip
         if self.augment is not None:
             item = augment_image(item, self.augment, self._rng)
-        return item
+        return self._crop(apply_exposure(item, self.exposure))
 
     def plain(self, idx: int) -> dict:
         """The whole image ``idx`` as decoded (no strip, no augmentation)."""
@@ -179,6 +191,29 @@ def augment_image(item: dict, p: dict, rng: np.random.Generator) -> dict:
     return out
 
 
+def exposure_rule(value) -> Exposure | None:
+    """An :class:`Exposure` from a config's or a checkpoint's ``exposure`` (a mapping or its JSON), ``None``
+    for none; an unreadable one is an :class:`InputError`."""
+    if value is None or isinstance(value, Exposure):
+        return value
+    try:
+        return Exposure.from_metadata(dict(value) if not isinstance(value, str) else value)
+    except (ValueError, TypeError) as exc:
+        raise InputError(None, f"bad exposure rule {value!r}: {exc}") from None
+
+
+def apply_exposure(item: dict, exposure: Exposure) -> dict:
+    """``item`` with its image scaled by ``exposure``'s gain and clipped to full scale (the runtime's rule,
+    :func:`polenet.runtime.features.run_perception` with ``gain=``). The image is (3, H, W) RGB in [0, 1];
+    the gain is computed from it as from the runtime's BGR image at white level 1."""
+    img = item["image"]
+    bgr = img.permute(1, 2, 0).numpy()[:, :, ::-1]
+    gain = exposure.gain(bgr, 1.0)
+    if gain == 1.0:
+        return item
+    return {**item, "image": (img * np.float32(gain)).clamp_(max=1.0)}
+
+
 def _collate(batch: list[dict]) -> dict:
     """Stack same-size images; a batch of mixed sizes is padded (pad pixels are ignored by the losses)."""
     hs = [b["image"].shape[1] for b in batch]
@@ -252,14 +287,20 @@ class PoleDataModule(L.LightningDataModule):
         seed: the split's seed.
         augment: augment the training images (:data:`AUGMENT_DEFAULTS`: give the keys to change,
             ``{}`` for the defaults); ``None`` (default): none. Validation images are never augmented.
+        exposure: train (and validate) on exposure-normalised images, the rule's parameters as in
+            :class:`polenet.runtime.exposure.Exposure` (e.g. ``{target: 0.51, power: 0.5}``, the shipped
+            models' rule); ``None`` (default): none. The rule is stored in the checkpoints and written into
+            the exported model's metadata, so the runtime applies the same rule.
     """
 
     def __init__(self, data: str = "", val: str | None = None, val_fraction: float = 0.2,
                  max_side: int | None = 768, crop_width: int | None = 320, batch_size: int = 4,
                  limit: int | None = None,
-                 num_workers: int = 0, seed: int = 0, augment: dict | None = None):
+                 num_workers: int = 0, seed: int = 0, augment: dict | None = None,
+                 exposure: dict | None = None):
         super().__init__()
         self.save_hyperparameters()
+        self.exposure = exposure_rule(exposure)
         self.train_set: PoleImages | None = None
         self.val_set: PoleImages | None = None
         self.data_hash = ""
@@ -282,8 +323,9 @@ class PoleDataModule(L.LightningDataModule):
             raise InputError(hp.data, "the dataset has no training images")
         self.data_hash = dataset_hash(train_items)
         log.info("training on %d images, validating on %d", len(train_items), len(val_items))
-        self.train_set = PoleImages(train_items, hp.max_side, hp.crop_width, seed=hp.seed, augment=hp.augment)
-        self.val_set = PoleImages(val_items, hp.max_side)
+        self.train_set = PoleImages(train_items, hp.max_side, hp.crop_width, seed=hp.seed, augment=hp.augment,
+                                    exposure=self.exposure)
+        self.val_set = PoleImages(val_items, hp.max_side, exposure=self.exposure)
 
     def train_dataloader(self) -> DataLoader:
         return DataLoader(self.train_set, batch_size=self.hparams.batch_size, shuffle=True,

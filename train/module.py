@@ -28,6 +28,13 @@ log = logging.getLogger(__name__)
 Init = Literal["config", "hand-tuned", "statistical"]
 
 
+def _exposure_json(exposure) -> dict | None:
+    """A datamodule's exposure rule as plain floats (checkpoints load with weights_only=True), or None."""
+    import dataclasses
+
+    return None if exposure is None else {k: float(v) for k, v in dataclasses.asdict(exposure).items()}
+
+
 def best_f1_threshold(scores: torch.Tensor, is_pole: torch.Tensor) -> tuple[float, float]:
     """(threshold, F1): the decision threshold of the grid 0.05, 0.06, ..., 0.95 that maximises the F1
     of ``scores >= threshold`` against the bool ``is_pole`` (the lowest such threshold on ties)."""
@@ -445,6 +452,8 @@ class PoleLitModule(L.LightningModule):
             # the working resolution: the runtime runs the perception at this longest side
             "max_side": getattr(getattr(self.trainer.datamodule, "hparams", None), "max_side", None),
             "init": self.hparams.init,
+            # the input's exposure rule the network was trained with (the export writes it into the model)
+            "exposure": _exposure_json(getattr(self.trainer.datamodule, "exposure", None)),
         }
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:

@@ -68,7 +68,7 @@ def prune_pixelnet(checkpoint: str, data: str, channels: int, out: str, images: 
     if not 1 <= channels <= net.pixelnet.channels:
         raise InputError(checkpoint, f"--channels must be in [1, {net.pixelnet.channels}], got {channels}")
     dm = PoleDataModule(data=data, max_side=ckpt.get("polenet", {}).get("max_side"), crop_width=None, batch_size=1,
-                        val_fraction=0.2, seed=seed)
+                        val_fraction=0.2, seed=seed, exposure=ckpt.get("polenet", {}).get("exposure"))
     dm.setup()
     batches = []
     for batch in dm.train_dataloader():

@@ -127,7 +127,7 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
         new.load_state_dict(state, strict=False)
         net = new.eval()
     dm = PoleDataModule(data=data, max_side=max_side, crop_width=None, batch_size=4, val_fraction=val_fraction,
-                        seed=seed)
+                        seed=seed, exposure=ckpt.get("polenet", {}).get("exposure"))
     dm.setup()
     pixel = {}
     if calibrate_pixels and net.pixelnet is not None:
@@ -198,7 +198,7 @@ def calibrate_threshold(checkpoint: str, data: str, out: str, rule: str = "box",
     net, _ = load_perception(checkpoint)
     net.eval()
     dm = PoleDataModule(data=data, max_side=ckpt.get("polenet", {}).get("max_side"), crop_width=None, batch_size=4,
-                        val_fraction=val_fraction, seed=seed)
+                        val_fraction=val_fraction, seed=seed, exposure=ckpt.get("polenet", {}).get("exposure"))
     dm.setup()
     xv, yv = _segments(net, dm.val_dataloader(), rule)
     if not len(yv) or not yv.any():

@@ -1,6 +1,7 @@
 """A shipped ONNX file back into a training checkpoint (polenet.export.from_onnx), checked against the file."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -29,6 +30,10 @@ def test_a_shipped_file_round_trips_through_a_checkpoint(name, tmp_path, capsys)
     src = OnnxModel.load(name)
     assert net.config() == src.metadata["perception_config"]
     assert meta["max_side"] == src.metadata.get("max_side") and meta["data_hash"] == src.metadata["data_hash"]
+    # the exposure rule rides along (the shipped stereo model has one, photos none), so an export applies it again
+    expected = src.metadata.get("exposure")
+    assert (json.loads(meta["exposure"]) if "exposure" in meta else None) == expected
+    assert (expected is not None) == (name == "stereo")
     # exported again, the network is the file's: the same masks and scores on a real image
     again = tmp_path / "again.onnx"
     export_model(net, again, metadata={"model_name": name, "max_side": meta["max_side"]})
