@@ -7,6 +7,10 @@ detector (``polenet evaluate``'s matching) at each threshold of a grid and print
 F1 for each, and the best. Use a validation set, never the test sets the figures are reported on.
 
     python benchmarks/threshold_sweep.py datasets/synth-val --model stereo [--grid 0.5:0.95:0.05] [--json out.json]
+    python benchmarks/threshold_sweep.py datasets/synth-val datasets/close-val-8300 ...   # pooled counts
+
+With several sets, each threshold's precision, recall and F1 are those of the pooled counts (TP, FP and FN
+summed over the sets), so a large set weighs more than a small one.
 
 Export the chosen value with ``polenet export CKPT --threshold T`` (or compare with ``polenet evaluate
 --threshold T``).
@@ -31,28 +35,33 @@ def _grid(text: str) -> list[float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset", help="labelled validation set (as polenet evaluate takes)")
+    ap.add_argument("dataset", nargs="+", help="labelled validation set(s) (as polenet evaluate takes)")
     ap.add_argument("--model", default="stereo", help="ONNX file or shipped model")
     ap.add_argument("--grid", type=_grid, default=_grid("0.5:0.95:0.05"), help="LO:HI:STEP (default 0.5:0.95:0.05)")
     ap.add_argument("--no-merge", action="store_true", help="the detector without fragment merging")
     ap.add_argument("--json", default=None, help="also write the rows here")
     args = ap.parse_args()
-    ds = load_dataset(args.dataset)
+    sets = [(d, load_dataset(d)) for d in args.dataset]
     rows = []
-    print(f"{args.dataset}: {args.model}, {len(list(ds))} images")
+    print(f"{', '.join(args.dataset)}: {args.model}, {sum(len(list(ds)) for _, ds in sets)} images")
     print(f"{'threshold':>9} {'P':>6} {'R':>6} {'F1':>6}  TP/FP/FN")
     for t in args.grid:
-        s = evaluate_model(args.model, ds, progress=False, merge=not args.no_merge, threshold=t).summary()
-        d = s["detection"]
-        rows.append({"threshold": t, **d})
-        print(f"{t:9.2f} {d['precision']:6.3f} {d['recall']:6.3f} {d['f1']:6.3f}  {d['tp']}/{d['fp']}/{d['fn']}")
+        tp = fp = fn = 0
+        for _, ds in sets:
+            d = evaluate_model(args.model, ds, progress=False, merge=not args.no_merge, threshold=t).summary()["detection"]
+            tp, fp, fn = tp + d["tp"], fp + d["fp"], fn + d["fn"]
+        p = tp / (tp + fp) if tp + fp else float("nan")
+        r = tp / (tp + fn) if tp + fn else float("nan")
+        f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp else float("nan")  # no detection at all: NaN
+        rows.append({"threshold": t, "precision": p, "recall": r, "f1": f1, "tp": tp, "fp": fp, "fn": fn})
+        print(f"{t:9.2f} {p:6.3f} {r:6.3f} {f1:6.3f}  {tp}/{fp}/{fn}")
     # ties: the higher (more precise) threshold; no detection at all (F1 NaN) ranks last
     best = max(rows, key=lambda r: (r["f1"] if np.isfinite(r["f1"]) else -1.0, r["threshold"]))
     print(f"best F1 {best['f1']:.3f} at threshold {best['threshold']:.2f}")
     if args.json:
         from polenet.atomic import write_text_atomic
 
-        write_text_atomic(args.json, json.dumps({"dataset": args.dataset, "model": args.model, "rows": rows,
+        write_text_atomic(args.json, json.dumps({"datasets": args.dataset, "model": args.model, "rows": rows,
                                                  "best": best}, indent=1))
 
 

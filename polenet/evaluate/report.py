@@ -138,15 +138,16 @@ def render_markdown(report: dict) -> str:
             if not a:
                 continue
             rows.append([f"`{s['model']}`", f"{a['found']}/{a['visible']} ({_f(a['found_rate'], pct=True)})",
-                         _f(a["hole_recall"], 2), _f(a["nut_recall"], 2),
+                         _f(a["hole_recall"], 2), _f(a.get("hole_recall_in_view", float("nan")), 2), _f(a["nut_recall"], 2),
                          _stat(a["hole_error"].get(bins[0]) if bins else None, 100, 2), _stat(a["hole_error"]["all"], 100, 2),
                          _stat(a["nut_error"].get(bins[0]) if bins else None, 100, 2), _stat(a["nut_error"]["all"], 100, 2),
                          _stat(a["screw_direction_deg"]["all"], 1, 2)])
-        L += _table(["model", "cross-arm found", "hole recall", "nut recall", f"hole error cm ({bins[0] if bins else ''})",
+        L += _table(["model", "cross-arm found", "hole recall", "hole recall (in view)", "nut recall", f"hole error cm ({bins[0] if bins else ''})",
                      "hole error cm (all)", f"nut error cm ({bins[0] if bins else ''})", "nut error cm (all)",
                      "screw direction deg (all)"], rows)
         L += ["", "Hole and nut recall: a true hole (nut) counts as found when a reported one lies within 5 cm "
-              "(greedy, nearest first, one-to-one)."]
+              "(greedy, nearest first, one-to-one). *In view*: only the true holes whose centres project "
+              "inside both images (an arm cut by the image border shows some of its holes only)."]
         L += [""]
     L += ["## Colour boxes", "", "H in radians (0..2π, kornia's scale; OpenCV's 8-bit H is H·90/π), S and V in 0..1.", ""]
     brow = []

@@ -240,17 +240,40 @@ def pole_errors(pred: dict, truth: dict, rig, centroid_ray: np.ndarray | None) -
     return out
 
 
-def crossarm_errors(pred_arms: Sequence[dict], truth_arm: dict | None) -> dict | None:
-    """Hole, nut and screw-direction errors of a scene's cross-arm; ``None`` when the scene has none visible."""
+def holes_in_view(holes: np.ndarray, rig, image_size: tuple[int, int] | None) -> np.ndarray:
+    """(N,) bool: the hole centre projects inside both images (``image_size`` (w, h)), in front of both
+    cameras. A hole outside either image (an arm cut by the image's border) cannot be measured by stereo."""
+    holes = np.asarray(holes, float).reshape(-1, 3)
+    if rig is None or image_size is None or not len(holes):
+        return np.ones(len(holes), bool)
+    from polenet.stereo.triangulate import project
+
+    w, h = image_size
+    ok = np.ones(len(holes), bool)
+    for uv in project(holes, rig):
+        ok &= np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    return ok
+
+
+def crossarm_errors(pred_arms: Sequence[dict], truth_arm: dict | None, rig=None,
+                    image_size: tuple[int, int] | None = None) -> dict | None:
+    """Hole, nut and screw-direction errors of a scene's cross-arm; ``None`` when the scene has none visible.
+
+    With the ``rig`` and the images' ``image_size``, ``holes_in_view`` / ``holes_found_in_view`` count only
+    the true holes whose centres project inside both images (:func:`holes_in_view`); without them every
+    hole counts as in view."""
     if not truth_arm or not (truth_arm.get("in_view_left", True) and truth_arm.get("in_view_right", True)):
         return None
     centre = _vec(truth_arm.get("center"))
     out: dict[str, Any] = {"distance": None if centre is None else float(centre[2]), "found": bool(pred_arms),
-                           "holes_true": 0, "holes_found": 0, "hole_errors": [], "nuts_true": 0, "nuts_found": 0,
-                           "nut_errors": [], "screw_direction": None}
+                           "holes_true": 0, "holes_found": 0, "holes_in_view": 0, "holes_found_in_view": 0,
+                           "hole_errors": [], "nuts_true": 0, "nuts_found": 0, "nut_errors": [],
+                           "screw_direction": None}
     holes_t = np.asarray([h for h in truth_arm.get("holes", []) if _vec(h) is not None], float).reshape(-1, 3)
     nuts_t = np.asarray([n for n in truth_arm.get("nuts", []) if _vec(n) is not None], float).reshape(-1, 3)
     out["holes_true"], out["nuts_true"] = int(holes_t.shape[0]), int(nuts_t.shape[0])
+    in_view = holes_in_view(holes_t, rig, image_size)
+    out["holes_in_view"] = int(in_view.sum())
     if not pred_arms:
         return out
     holes_p = [h.get("position") for a in pred_arms for h in a.get("holes", [])]
@@ -260,6 +283,7 @@ def crossarm_errors(pred_arms: Sequence[dict], truth_arm: dict | None) -> dict |
     _, dh = match_points_3d(holes_p, holes_t, HOLE_GATE_M)
     _, dn = match_points_3d(nuts_p, nuts_t, NUT_GATE_M)
     out["holes_found"] = int(np.isfinite(dh).sum())
+    out["holes_found_in_view"] = int((np.isfinite(dh) & in_view).sum())
     out["hole_errors"] = [float(x) for x in dh[np.isfinite(dh)]]
     out["nuts_found"] = int(np.isfinite(dn).sum())
     out["nut_errors"] = [float(x) for x in dn[np.isfinite(dn)]]
@@ -457,7 +481,8 @@ def evaluate_image(detector, item, rig, truth: dict | None, iou: str = "box", ax
                 errs["distance"] = gt_distance[j]
                 rec.pole_errors.append(errs)
     if truth is not None and right is not None:
-        rec.crossarm = crossarm_errors(doc.get("crossarms", []), truth.get("crossarm"))
+        rec.crossarm = crossarm_errors(doc.get("crossarms", []), truth.get("crossarm"), rig,
+                                       (left.shape[1], left.shape[0]))
     return rec
 
 
@@ -616,10 +641,14 @@ class ModelEval:
             sd = [(a["distance"], a["screw_direction"]) for a in arms if a["screw_direction"] is not None]
             ht, hf = sum(a["holes_true"] for a in arms), sum(a["holes_found"] for a in arms)
             nt, nf = sum(a["nuts_true"] for a in arms), sum(a["nuts_found"] for a in arms)
+            hv = sum(a.get("holes_in_view", a["holes_true"]) for a in arms)
+            hfv = sum(a.get("holes_found_in_view", a["holes_found"]) for a in arms)
             out["crossarm"] = {
                 "visible": len(arms), "found": sum(a["found"] for a in arms),
                 "found_rate": sum(a["found"] for a in arms) / len(arms),
                 "hole_recall": hf / ht if ht else float("nan"), "nut_recall": nf / nt if nt else float("nan"),
+                # the holes whose centres are inside both images: what stereo can measure at all
+                "holes_in_view": hv, "hole_recall_in_view": hfv / hv if hv else float("nan"),
                 "hole_gate_m": HOLE_GATE_M, "nut_gate_m": NUT_GATE_M,
                 "hole_error": M.errors_by_bin([d for d, _ in hd], [e for _, e in hd], self.bins),
                 "nut_error": M.errors_by_bin([d for d, _ in nd], [e for _, e in nd], self.bins),

@@ -186,6 +186,26 @@ def test_crossarm_errors_by_hand():
     assert missed["found"] is False and missed["holes_found"] == 0
 
 
+def test_holes_outside_an_image_are_not_in_view(rig):
+    """An arm cut by the image border: its holes outside either image are counted apart (in-view recall)."""
+    w, h = rig.image_size
+    holes = [[-0.4, -0.2, 4.0], [0.0, -0.2, 4.0], [0.4, -0.2, 4.0], [2.5, -0.2, 4.0],  # the last: off the right
+             [0.0, -0.2, -1.0]]  # behind the cameras
+    assert R.holes_in_view(np.array(holes), rig, (w, h)).tolist() == [True, True, True, False, False]
+    # a hole just inside the left image but outside the right one (the right camera sits 0.12 m to the right)
+    u_left = 2.0  # px
+    x = (u_left - rig.K1[0, 2]) * 4.0 / rig.K1[0, 0]
+    assert R.holes_in_view(np.array([[x, -0.2, 4.0]]), rig, (w, h)).tolist() == [False]
+    truth = {"center": [0.0, -0.2, 4.0], "normal": [0.0, 0.0, -1.0], "holes": holes[:4], "nuts": [],
+             "in_view_left": True, "in_view_right": True}
+    pred = [{"holes": [{"position": [0.0, -0.2, 4.01]}, {"position": [0.4, -0.2, 4.0]}], "nuts": []}]
+    e = R.crossarm_errors(pred, truth, rig, (w, h))
+    assert (e["holes_true"], e["holes_found"], e["holes_in_view"], e["holes_found_in_view"]) == (4, 2, 3, 2)
+    # without the rig every hole counts as in view (the old figure)
+    e = R.crossarm_errors(pred, truth)
+    assert (e["holes_in_view"], e["holes_found_in_view"]) == (4, 2)
+
+
 def test_prediction_records_tie_poles_to_candidates():
     from polenet.runtime.result import Candidate
 
