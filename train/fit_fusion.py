@@ -38,13 +38,15 @@ def collect(model: str, datasets: list[str], floor: float, features: tuple[str, 
     poles."""
     from polenet import Detector
     from polenet.evaluate.matching import box_iou
-    from polenet.evaluate.run import labelled_pairs
+    from polenet.evaluate.run import dataset_spec, labelled_pairs
+    from polenet.spec import load_spec
 
     # one model load for every pair (the rig goes with each detect call); the collecting fusion measures
     # every candidate down to the floor and keeps its features
     det = Detector.load(model, fusion=StereoFusion(tuple([0.0] * len(features)), 0.0, floor, tuple(features)))
     feats, labels, scores, n_gt = [], [], [], 0
     for path in datasets:
+        det.spec = dataset_spec(path) or load_spec(None)  # each set's own pole spec, as polenet evaluate takes it
         for item, rig, left, right, gt in labelled_pairs(path, model):
             n_gt += len(gt)
             res = det.detect(left, right, rig=rig, keep_all=True, left_path=item.path, right_path=item.right_path)

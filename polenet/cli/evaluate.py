@@ -52,6 +52,10 @@ def register(subparsers) -> None:
     p.add_argument("--bins", type=_bins, default=None, metavar="2-5,5-10,10-15",
                    help="distance bins in metres (default 2-5,5-10,10-15)")
     p.add_argument("--worst", type=int, default=12, metavar="K", help="images in each worst-case grid (default 12)")
+    p.add_argument("--pole-spec", default=None, metavar="SPEC",
+                   help="pole-spec.yaml or a shipped spec name (japanese-concrete, mexican-concrete) the detector "
+                        "gates and measures with (default: the dataset's own pole-spec.yaml, which polenet data synth "
+                        "writes, else the default spec)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -78,11 +82,13 @@ def run(args) -> int:
                + (" --iou mask" if args.iou == "mask" else "") + (" --no-axis-rule" if args.no_axis_rule else "") + (" --no-merge" if args.no_merge else "")
                + (f" --threshold {args.threshold:g}" if args.threshold is not None else "")
                + (f" --verify-threshold {args.verify_threshold:g}" if args.verify_threshold is not None else "")
-               + (" --no-stereo-score" if args.no_stereo_score else ""))
+               + (" --no-stereo-score" if args.no_stereo_score else "")
+               + (f" --pole-spec {shlex.quote(args.pole_spec)}" if args.pole_spec else ""))
     report = evaluate_dataset(args.dataset, models, args.out_dir, limit=args.limit, bins=bins, iou=args.iou,
                               axis_rule=not args.no_axis_rule, worst=args.worst, progress=not args.no_progress,
                               command=command, merge=not args.no_merge, threshold=args.threshold,
-                              verify_threshold=args.verify_threshold, stereo_score=not args.no_stereo_score)
+                              verify_threshold=args.verify_threshold, stereo_score=not args.no_stereo_score,
+                              spec=args.pole_spec if args.pole_spec else "dataset")
     print(format_summary(report))
     print(f"report: {args.out_dir}/report.md (figures and report.json beside it)")
     return 0

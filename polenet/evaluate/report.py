@@ -71,8 +71,12 @@ def render_markdown(report: dict) -> str:
           f"- Command: `{report['command']}`",
           "- Headline AP: **AP50 (COCO 101-point interpolated, box IoU 0.5)**; VOC all-points AP50 beside it.",
           "- Precision, recall, F1 and the confusion matrix are at each model's own decision threshold; the PR "
-          "curve and AP use every classified segment, also those below it.", ""]
-    L += ["## Models side by side", ""]
+          "curve and AP use every classified segment, also those below it."]
+    specs = sorted({(s.get("model_info") or {}).get("pole_spec") for s in models} - {None})
+    if specs:
+        L += [f"- Pole spec (diameter gate, cross-arm, nut offsets): `{'`, `'.join(specs)}` (the dataset's "
+              "`pole-spec.yaml` where it has one, else the default; `--pole-spec` sets another)."]
+    L += ["", "## Models side by side", ""]
     rows = []
     for s in models:
         d = s["detection"]

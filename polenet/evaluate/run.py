@@ -488,13 +488,15 @@ def evaluate_image(detector, item, rig, truth: dict | None, iou: str = "box", ax
 
 # ---------------------------------------------------------------------------------------------- per model
 def load_model(name: str, rig=None, merge: bool = True, threshold: float | None = None,
-               verify_threshold: float | None = None, stereo_score: bool = True):
+               verify_threshold: float | None = None, stereo_score: bool = True, spec=None):
     """A :class:`polenet.Detector` for ``name`` (shipped name or ONNX file), or the OpenCV peer.
 
     ``merge``: the detector joins collinear fragments of accepted segments (``Detector(merge=)``);
     ``threshold``: decision threshold instead of the model's own (``None``: the model's; not the peer's);
     ``verify_threshold``: the stereo verification threshold instead of the model's own (``Detector``);
-    ``stereo_score``: ``False`` turns a model's stored stereo score off (``Detector(fusion=None)``)."""
+    ``stereo_score``: ``False`` turns a model's stored stereo score off (``Detector(fusion=None)``);
+    ``spec``: the pole spec (a :class:`~polenet.spec.PoleSpec`, a file or a shipped name; ``None``: the
+    default); the OpenCV peer has its own fixed gate."""
     if name == PEER_NAME:
         from polenet.evaluate.peer import OpenCVPeer, peer_bounds_from
 
@@ -509,15 +511,37 @@ def load_model(name: str, rig=None, merge: bool = True, threshold: float | None 
     from polenet import Detector
 
     return Detector.load(name, rig=rig, merge=merge, threshold=threshold, verify_threshold=verify_threshold,
-                         fusion="model" if stereo_score else None)
+                         fusion="model" if stereo_score else None, spec=spec)
+
+
+def dataset_spec(root: str | os.PathLike):
+    """The pole spec a labelled dataset was made for: its ``pole-spec.yaml`` (``polenet data synth`` writes
+    one), else ``None`` (the shipped default). A spec file that does not read is an ``InputError``."""
+    from polenet.spec import PoleSpec
+
+    path = Path(root) / "pole-spec.yaml"
+    return PoleSpec.load(path) if path.is_file() else None
+
+
+def resolve_spec(spec, root: str | os.PathLike):
+    """``spec`` as evaluation takes it: ``"dataset"`` -> :func:`dataset_spec` of ``root``; a
+    :class:`~polenet.spec.PoleSpec`, a file or a shipped name -> that spec; ``None`` -> ``None`` (default)."""
+    from polenet.spec import PoleSpec, load_spec
+
+    if isinstance(spec, str) and spec == "dataset":
+        return dataset_spec(root)
+    if spec is None or isinstance(spec, PoleSpec):
+        return spec
+    return load_spec(spec)
 
 
 class _RigCache:
     """One rig per calib.yaml, and one loaded model per (model, rig)."""
 
     def __init__(self, model: str, root: Path, merge: bool = True, threshold: float | None = None,
-                 verify_threshold: float | None = None, stereo_score: bool = True):
+                 verify_threshold: float | None = None, stereo_score: bool = True, spec=None):
         self.model = model
+        self.spec = spec
         self.stereo_score = stereo_score
         self.root = root
         self.merge = merge
@@ -547,7 +571,8 @@ class _RigCache:
         if self._det is None or key != self._det_key:
             rig = self._rigs.get(str(rig_path)) if rig_path is not None else None
             self._det = load_model(self.model, rig=rig, merge=self.merge, threshold=self.threshold,
-                                   verify_threshold=self.verify_threshold, stereo_score=self.stereo_score)
+                                   verify_threshold=self.verify_threshold, stereo_score=self.stereo_score,
+                                   spec=self.spec)
             self._det_key = key
         return self._det
 
@@ -662,13 +687,18 @@ class ModelEval:
 def evaluate_model(model: str, dataset, bins: Sequence[tuple[float, float]] = M.DEFAULT_DISTANCE_BINS,
                    limit: int | None = None, iou: str = "box", axis_rule: bool = True,
                    progress: bool = True, merge: bool = True, threshold: float | None = None,
-                   verify_threshold: float | None = None, stereo_score: bool = True) -> ModelEval:
-    """Run one model over a dataset (the first ``limit`` items) and score every image."""
+                   verify_threshold: float | None = None, stereo_score: bool = True,
+                   spec="dataset") -> ModelEval:
+    """Run one model over a dataset (the first ``limit`` items) and score every image.
+
+    ``spec``: the pole spec the detector gates and measures with (:func:`resolve_spec`); by default the
+    dataset's own ``pole-spec.yaml`` where it has one (its cross-arms and nuts follow it), else the default."""
     from tqdm import tqdm
 
     items = list(dataset)[:limit] if limit else list(dataset)
+    spec = resolve_spec(spec, dataset.root)
     cache = _RigCache(model, Path(dataset.root), merge=merge, threshold=threshold, verify_threshold=verify_threshold,
-                      stereo_score=stereo_score)
+                      stereo_score=stereo_score, spec=spec)
     images: list[ImageEval] = []
     info: dict = {}
     fb = None
@@ -690,6 +720,7 @@ def evaluate_model(model: str, dataset, bins: Sequence[tuple[float, float]] = M.
             info = {"name": getattr(det, "model_name", model), "threshold": getattr(det, "threshold", None),
                     "verify_threshold": getattr(det, "verify_threshold", None),
                     "stereo_score": getattr(det, "fusion", None) is not None,
+                    "pole_spec": getattr(getattr(det, "spec", None), "name", None),
                     "exposure": (asdict(det.exposure) if getattr(det, "exposure", None) is not None
                                  else None),
                     "sha256": getattr(det, "sha256", None) or getattr(getattr(det, "model", None), "sha256", None),
@@ -761,8 +792,11 @@ def evaluate_dataset(dataset_path: str | os.PathLike, models: Sequence[str], out
                      limit: int | None = None, bins: Sequence[tuple[float, float]] = M.DEFAULT_DISTANCE_BINS,
                      iou: str = "box", axis_rule: bool = True, worst: int = 12, progress: bool = True,
                      command: str = "", merge: bool = True, threshold: float | None = None,
-                     verify_threshold: float | None = None, stereo_score: bool = True) -> dict:
+                     verify_threshold: float | None = None, stereo_score: bool = True,
+                     spec="dataset") -> dict:
     """Evaluate every model on one dataset and write ``report.md``, ``report.json`` and the plots.
+
+    ``spec``: as :func:`evaluate_model` takes it (default: the dataset's ``pole-spec.yaml``, else the default).
 
     Returns:
         the ``report.json`` document.
@@ -784,11 +818,12 @@ def evaluate_dataset(dataset_path: str | os.PathLike, models: Sequence[str], out
     for m in models:  # fail fast on a missing or corrupt model, before the long run
         load_model(m)
     ds = load_dataset(dataset_path)
+    spec = resolve_spec(spec, ds.root)  # a bad spec file fails here, before the long run
     items = list(ds)[:limit] if limit else list(ds)
     n_truth = sum(1 for it in items if it.is_pair and (Path(it.path).parent / "truth.json").is_file())
     evals = [evaluate_model(m, ds, bins=bins, limit=limit, iou=iou, axis_rule=axis_rule, progress=progress,
                             merge=merge, threshold=threshold, verify_threshold=verify_threshold,
-                            stereo_score=stereo_score) for m in models]
+                            stereo_score=stereo_score, spec=spec) for m in models]
     summaries = [e.summary() for e in evals]
     figures: dict[str, Any] = {}
     figures["pr_curves"] = plots.plot_pr_curves(summaries, out / "pr_curves.png",

@@ -248,3 +248,34 @@ def test_truth_distance_of_a_pole_seen_from_above(rig):
     assert 4.0 < z3 < 6.0
     # row 120 is y_n = -0.02: Y(t) = 1 - 4t = -0.02 (4 + 2t) -> t = 1.08 / 3.96
     assert z3 == pytest.approx(4.0 + 2.0 * 1.08 / 3.96)
+
+
+def test_the_datasets_pole_spec_is_the_one_evaluated_with(stereo_dataset, tmp_path, capsys):
+    """A dataset made for another pole (its ``pole-spec.yaml``) is measured with that pole's gate, arm and nuts."""
+    from polenet.spec import PoleSpec
+
+    ds = tmp_path / "ds"
+    shutil.copytree(stereo_dataset, ds)
+    assert R.dataset_spec(ds) is None  # no file: the default
+    PoleSpec.shipped("mexican-concrete").save(ds / "pole-spec.yaml")
+    assert R.dataset_spec(ds).name == "mexican-concrete"
+    doc = _evaluate(ds, tmp_path / "a", "--model", "stereo")
+    infos = {m["model"]: m["model_info"] for m in doc["models"]}
+    assert infos["stereo"]["pole_spec"] == "mexican-concrete"
+    assert "`mexican-concrete`" in (tmp_path / "a" / "report.md").read_text()
+    # --pole-spec sets another; a spec whose gate no pole passes loses the poles (the spec is used, not just named)
+    wide = PoleSpec.shipped("japanese-concrete")
+    doc = _evaluate(ds, tmp_path / "b", "--model", "stereo", "--pole-spec", "japanese-concrete")
+    assert {m["model"]: m["model_info"] for m in doc["models"]}["stereo"]["pole_spec"] == "japanese-concrete"
+    tp_default = {m["model"]: m["detection"]["tp"] for m in doc["models"]}["stereo"]
+    assert tp_default >= 1
+    giant = tmp_path / "giant.yaml"
+    PoleSpec.from_dict({"name": "giant", "pole": {"diameter_min_m": 0.6, "diameter_max_m": 0.8},
+                        "crossarm": dict(vars(wide.crossarm))}).save(giant)
+    doc = _evaluate(ds, tmp_path / "c", "--model", "stereo", "--pole-spec", str(giant))
+    assert {m["model"]: m["detection"]["tp"] for m in doc["models"]}["stereo"] < tp_default
+    # an unreadable spec file in the dataset is one line naming it
+    (ds / "pole-spec.yaml").write_text("pole: [1, 2\n")
+    assert main(["evaluate", str(ds), "--model", "stereo", "--out-dir", str(tmp_path / "d"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pole-spec.yaml" in err[0]
