@@ -61,6 +61,11 @@ _MIN_PLANE_ANGLE_DEG = 0.5    # bisecting planes closer than this to parallel: n
 _MIN_DEPTH_M = 0.2
 _MAX_DEPTH_M = 200.0
 _SNAP_RADIUS_AGREEMENT = 0.15  # snapped silhouettes: left and right cameras' radii within this fraction
+_GATE_SIGMAS = 0.0  # the diameter gate's margin beyond the spec's range, in standard deviations of the
+                    # diameter measured from edges with sigma_px noise (diameter_sigma). 0, the bare range:
+                    # 3 and 5 were measured on the validation sets and admitted a false pole (mostly
+                    # segments at 15-30 m, whose sigma is centimetres) for each pole they recovered
+                    # (benchmarks/diameter_gate.py, docs/geometry.md)
 
 
 # ----------------------------------------------------------------------------------------------- 2D
@@ -978,8 +983,27 @@ def _measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left
     if m.axis is not None:
         m.inclination_deg = inclination_deg(m.axis)
     if m.diameter is not None and spec is not None:
-        m.diameter_ok = bool(spec.diameter_min_m <= m.diameter <= spec.diameter_max_m)
+        sd = diameter_sigma(float(m.diameter), float(pos[2]), rig, sigma_px)
+        m.extra["diameter_sigma_m"] = sd
+        tol = _GATE_SIGMAS * sd
+        m.diameter_ok = bool(spec.diameter_min_m - tol <= m.diameter <= spec.diameter_max_m + tol)
     return m
+
+
+def diameter_sigma(diameter: float, depth: float, rig: StereoRig, sigma_px: float) -> float:
+    """First-order standard deviation (metres) of a stereo diameter ``diameter`` measured at depth ``depth``.
+
+    The diameter is ``Z w / f`` with ``w`` the silhouette's width in pixels (two edges, each with
+    ``sigma_px`` noise: ``var(w) = 2 sigma_px^2``) and ``Z`` from a disparity with the same noise in both
+    views (``sigma_Z / Z = sqrt(2) sigma_px / disparity``, disparity ``f B / Z``); the two in quadrature:
+    ``sqrt(2) sigma_px (Z / f) sqrt(1 + (diameter / B)^2)``. The diameter gate widens the spec's range by
+    ``_GATE_SIGMAS`` of it (0 by default: the bare range), so that with a margin a pole measured a few
+    millimetres beyond its spec is not dropped (at 5 m, f = 600 px, B = 0.12 m and 0.25 px: 5.7 mm for
+    a 0.2 m pole). Recorded in ``extra["diameter_sigma_m"]`` whatever the margin.
+    """
+    f = rig.focal_px
+    b = max(rig.baseline, 1e-9)
+    return float(math.sqrt(2.0) * sigma_px * (depth / f) * math.sqrt(1.0 + (diameter / b) ** 2))
 
 
 # ------------------------------------------------------------------------ the axis from surface texture

@@ -188,6 +188,35 @@ def test_diameter_gate(scene, rig):
     assert m.diameter is not None and m.diameter_ok is False
 
 
+def test_diameter_gate_margin_is_the_measurements_sigma(scene, rig, monkeypatch):
+    """The gate widens the spec's range by _GATE_SIGMAS standard deviations of the measured diameter: a
+    range ending half a margin under the measurement passes, one ending two margins under it does not;
+    with no margin (the default) the bare range decides."""
+    from polenet.runtime import pole as P
+
+    left, right = describe_segment(scene.left_pole), describe_segment(scene.right_pole)
+    m0 = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec())
+    under = PoleSpec(name="1 mm under", diameter_min_m=0.05, diameter_max_m=m0.diameter - 0.001)
+    monkeypatch.setattr(P, "_GATE_SIGMAS", 0.0)
+    assert measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, under).diameter_ok is False
+    monkeypatch.setattr(P, "_GATE_SIGMAS", 3.0)
+
+    left, right = describe_segment(scene.left_pole), describe_segment(scene.right_pole)
+    m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec())
+    sd = m.extra["diameter_sigma_m"]
+    z = float(m.position[2])
+    # the closed form: sqrt(2) sigma_px (Z / f) sqrt(1 + (d / B)^2), millimetres at these ranges
+    assert sd == pytest.approx(P.diameter_sigma(m.diameter, z, rig, 0.25), rel=0.2)
+    assert 1e-4 < sd < 0.02
+    margin = P._GATE_SIGMAS * sd
+    inside = PoleSpec(name="just under", diameter_min_m=0.05, diameter_max_m=m.diameter - 0.5 * margin)
+    beyond = PoleSpec(name="well under", diameter_min_m=0.05, diameter_max_m=m.diameter - 2.0 * margin)
+    assert measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, inside).diameter_ok is True
+    assert measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, beyond).diameter_ok is False
+    low = PoleSpec(name="just over", diameter_min_m=m.diameter + 0.5 * margin, diameter_max_m=1.0)
+    assert measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, low).diameter_ok is True
+
+
 # -------------------------------------------------------------------------------------- pairing
 def test_pair_segments_picks_the_same_pole(scene, rig):
     left, right = describe_segment(scene.left_pole), describe_segment(scene.right_pole)
