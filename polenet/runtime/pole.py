@@ -63,8 +63,8 @@ _MAX_DEPTH_M = 200.0
 _SNAP_RADIUS_AGREEMENT = 0.15  # snapped silhouettes: left and right cameras' radii within this fraction
 _GATE_SIGMAS = 0.0  # the diameter gate's margin beyond the spec's range, in standard deviations of the
                     # diameter measured from edges with sigma_px noise (diameter_sigma). 0, the bare range:
-                    # 3 and 5 were measured on the validation sets and admitted a false pole (mostly
-                    # segments at 15-30 m, whose sigma is centimetres) for each pole they recovered
+                    # 3 and 5 were measured on the validation sets and admitted about a false pole
+                    # (segments at 15-30 m among them, whose sigma is centimetres) for each pole they recovered
                     # (benchmarks/diameter_gate.py, docs/geometry.md)
 
 
