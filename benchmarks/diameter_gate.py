@@ -1,11 +1,13 @@
-"""The diameter gate's margin (``polenet.runtime.pole._GATE_SIGMAS``): pooled detection counts per value.
+"""The diameter gate's margin and retry (``polenet.runtime.pole._GATE_SIGMAS``, ``_MIXED_SNAP``): pooled F1 per value.
 
 The gate drops a measured pole whose stereo diameter lies outside the pole spec's range widened by
-``k`` standard deviations of the measurement (``diameter_sigma``). For each ``k`` this runs a model
-through ``polenet evaluate``'s matching on every set and prints per set F1 / AP50 and the pooled F1.
-Choose on validation sets, never on the sets the figures are reported on.
+``k`` standard deviations of the measurement (``diameter_sigma``); ``--mixed-snap 1`` retries a gate
+failure with the edges snapped in either view (``_MIXED_SNAP``). For each pair of values this runs a
+model through ``polenet evaluate``'s matching on every set and prints per set F1 / AP50 and the pooled
+F1. Choose on validation sets, never on the sets the figures are reported on.
 
-    python benchmarks/diameter_gate.py datasets/synth-val datasets/close-val-8300 --model stereo --sigmas 0,3
+    python benchmarks/diameter_gate.py datasets/synth-val datasets/close-val-8300 --model stereo --sigmas 0,3 \
+        --mixed-snap 0,1
 """
 from __future__ import annotations
 
@@ -22,10 +24,13 @@ def main() -> None:
     ap.add_argument("datasets", nargs="+")
     ap.add_argument("--model", default="stereo")
     ap.add_argument("--sigmas", default="0,3", help="comma-separated margins in standard deviations")
+    ap.add_argument("--mixed-snap", default="1", help="comma-separated 0/1: _MIXED_SNAP off / on")
     args = ap.parse_args()
     sets = [(d, load_dataset(d)) for d in args.datasets]
-    for k in [float(v) for v in args.sigmas.split(",") if v.strip()]:
-        pole._GATE_SIGMAS = k
+    grid = [(float(k), int(x)) for x in args.mixed_snap.split(",") if x.strip()
+            for k in args.sigmas.split(",") if k.strip()]
+    for k, mixed in grid:
+        pole._GATE_SIGMAS, pole._MIXED_SNAP = k, bool(mixed)
         tp = fp = fn = 0
         parts = []
         for name, ds in sets:
@@ -34,7 +39,7 @@ def main() -> None:
             tp, fp, fn = tp + e["tp"], fp + e["fp"], fn + e["fn"]
             parts.append(f"{Path(name).name} {e['f1']:.3f}/{s['ap50_coco']:.3f}")
         f1 = 2 * tp / max(2 * tp + fp + fn, 1)
-        print(f"k {k:g}: pooled F1 {f1:.3f} (tp {tp}, fp {fp}, fn {fn}); F1/AP50 " + "; ".join(parts), flush=True)
+        print(f"k {k:g} mixed-snap {mixed}: pooled F1 {f1:.3f} (tp {tp}, fp {fp}, fn {fn}); F1/AP50 " + "; ".join(parts), flush=True)
 
 
 if __name__ == "__main__":

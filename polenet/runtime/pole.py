@@ -61,6 +61,7 @@ _MIN_PLANE_ANGLE_DEG = 0.5    # bisecting planes closer than this to parallel: n
 _MIN_DEPTH_M = 0.2
 _MAX_DEPTH_M = 200.0
 _SNAP_RADIUS_AGREEMENT = 0.15  # snapped silhouettes: left and right cameras' radii within this fraction
+_MIXED_SNAP = True  # a measurement that fails the gate is retried with the edges snapped in either view
 _GATE_SIGMAS = 0.0  # the diameter gate's margin beyond the spec's range, in standard deviations of the
                     # diameter measured from edges with sigma_px noise (diameter_sigma). 0, the bare range:
                     # 3 and 5 were measured on the validation sets and admitted about a false pole
@@ -819,7 +820,9 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
 
     When the measurement fails the spec's diameter gate and a segment carries a second edge hypothesis
     (``alternative``: holes inside the silhouette bridged or not), the other combinations are measured
-    too and the first that passes the gate is returned. With ``texture`` (and both images) the axis'
+    too and the first that passes the gate is returned; failing those, the silhouettes with their edges
+    snapped (:func:`snap_edges`) in either view, or both, whatever sides moved, when they pass the gate
+    and the cameras' radii agree (``_MIXED_SNAP``). With ``texture`` (and both images) the axis'
     tilt towards the cameras is then re-measured from the pole's surface texture
     (:func:`texture_axis`, :func:`fuse_texture_axis`; ``extra["axis_tilt"]`` says how it was set), and
     with ``texture_position`` also the axis point's depth along the left centroid's ray
@@ -892,6 +895,7 @@ def fuse_texture_position(position: np.ndarray, position_cov: np.ndarray | None,
 def _measure_pole_gated(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_bgr: np.ndarray | None,
                         right_bgr: np.ndarray | None, rig: StereoRig | None, spec: PoleSpec | None,
                         sigma_px: float, method: str, refine: bool) -> PoleMeasurement:
+    snapped = (None, None)
     if refine and right_seg is not None and left_bgr is not None and right_bgr is not None:
         snapped = (snap_edges(left_seg, left_bgr), snap_edges(right_seg, right_bgr))
         # a shadowed half is the pole's surface under the light, seen alike by both cameras: the same
@@ -918,6 +922,19 @@ def _measure_pole_gated(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None
             alt = _measure_pole(ls, rs, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
             if alt.diameter_ok:
                 return alt
+    if _MIXED_SNAP and refine and left_bgr is not None and right_bgr is not None and (
+            snapped[0] is not None or snapped[1] is not None):
+        # the gate failed with the masks' edges: the edges snapped in either view, or both, whatever their
+        # sides, when the snapped silhouettes pass the gate and agree on the radius in both views
+        combos = [(snapped[0] or left_seg, snapped[1] or right_seg)]
+        combos += [(snapped[0], right_seg)] if snapped[0] is not None and snapped[1] is not None else []
+        combos += [(left_seg, snapped[1])] if snapped[0] is not None and snapped[1] is not None else []
+        for ls, rs in combos:
+            ms = _measure_pole(ls, rs, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
+            if ms.measured and ms.diameter_ok and ms.radii_agree(_SNAP_RADIUS_AGREEMENT):
+                ms.left, ms.right = left_seg, right_seg
+                ms.extra["edges_snapped"] = "mixed"
+                return ms
     return m
 
 

@@ -281,6 +281,34 @@ def test_edge_moved_in_one_view_only_is_not_used(scene, rig):
     assert "edges_snapped" not in m.extra
 
 
+def test_gate_failure_is_retried_with_edges_snapped_on_different_sides(scene, rig, monkeypatch):
+    """Masks 6 px short of the outline on different sides in the two views (the left view's right edge,
+    the right view's left edge; close-val-8300 scene 30 in the validation sets): the measurement fails a spec of the true diameter +- 2 cm, and is retried
+    with the snapped silhouettes, which pass it and agree on the radius."""
+    from polenet.runtime import pole as P
+
+    def cut(mask, side, n):  # the mask short of the outline by n px on one side
+        out = mask.astype(bool).copy()
+        for v in range(out.shape[0]):
+            c = np.flatnonzero(out[v])
+            if c.size > 2 * n:
+                out[v, c[-n:] if side == "right" else c[:n]] = False
+        return out
+
+    left = describe_segment(cut(scene.left_pole, "right", 6))
+    right = describe_segment(cut(scene.right_pole, "left", 6))
+    _, d_true = _truth_at_centroid(rig, scene.pole, describe_segment(scene.left_pole).centroid)
+    spec = PoleSpec(name="this pole", diameter_min_m=d_true - 0.02, diameter_max_m=d_true + 0.02)
+    monkeypatch.setattr(P, "_MIXED_SNAP", False)
+    off = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, spec)
+    assert off.diameter_ok is False
+    monkeypatch.setattr(P, "_MIXED_SNAP", True)
+    m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, spec)
+    assert m.diameter_ok is True and m.extra["edges_snapped"] == "mixed"
+    assert abs(m.diameter - d_true) < 0.01
+    assert m.left.bbox == left.bbox and m.right.bbox == right.bbox  # the 2D report stays the masks'
+
+
 def test_axis_covariance_is_honest(scene, rig):
     """axis_cov: symmetric, PSD, no spread along the (unit) axis itself, and the true axis within 3 sigma."""
     left, right = describe_segment(scene.left_pole), describe_segment(scene.right_pole)
