@@ -305,6 +305,8 @@ class Detector:
                 det.position, det.position_cov, det.axis = m.position, m.position_cov, m.axis
                 if m.axis_cov is not None:
                     det.extra["axis_cov"] = m.axis_cov
+                if m.extra.get("diameter_sigma_m") is not None:
+                    det.extra["diameter_sigma"] = m.extra["diameter_sigma_m"]
                 det.inclination_deg, det.diameter = m.inclination_deg, m.diameter
             elif m is not None and m.reason:
                 log.info("pole %s: 3D not measured: %s", det.left.bbox, m.reason)

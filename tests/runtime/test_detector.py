@@ -97,6 +97,8 @@ def test_stereo_model_measures_the_demo_pole(demo):
         s = np.clip((v - base[1]) / (top[1] - base[1]), 0, 1)
         d_t = 2 * (pole_t["radius_bottom_m"] + s * (pole_t["radius_top_m"] - pole_t["radius_bottom_m"]))
         assert abs(best["diameter"] - d_t) < 0.03
+        # its first-order sigma from sigma_px edge noise (extra field): millimetres at these ranges
+        assert 1e-4 < best["diameter_sigma"] < 0.02
 
 
 def test_single_photo_gives_2d_only(demo):
