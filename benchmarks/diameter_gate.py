@@ -2,7 +2,8 @@
 
 The gate drops a measured pole whose stereo diameter lies outside the pole spec's range widened by
 ``k`` standard deviations of the measurement (``diameter_sigma``); ``--mixed-snap 1`` retries a gate
-failure with the edges snapped in either view (``_MIXED_SNAP``). For each pair of values this runs a
+failure with the edges snapped in either view (``_MIXED_SNAP``), ``--tilted-snap 1`` then with outlines
+at an angle to the masks' edges (``_TILTED_SNAP``). For each pair of values this runs a
 model through ``polenet evaluate``'s matching on every set and prints per set F1 / AP50 and the pooled
 F1. Choose on validation sets, never on the sets the figures are reported on.
 
@@ -25,12 +26,13 @@ def main() -> None:
     ap.add_argument("--model", default="stereo")
     ap.add_argument("--sigmas", default="0,3", help="comma-separated margins in standard deviations")
     ap.add_argument("--mixed-snap", default="1", help="comma-separated 0/1: _MIXED_SNAP off / on")
+    ap.add_argument("--tilted-snap", default="1", help="comma-separated 0/1: _TILTED_SNAP off / on")
     args = ap.parse_args()
     sets = [(d, load_dataset(d)) for d in args.datasets]
-    grid = [(float(k), int(x)) for x in args.mixed_snap.split(",") if x.strip()
-            for k in args.sigmas.split(",") if k.strip()]
-    for k, mixed in grid:
-        pole._GATE_SIGMAS, pole._MIXED_SNAP = k, bool(mixed)
+    grid = [(float(k), int(x), int(y)) for y in args.tilted_snap.split(",") if y.strip()
+            for x in args.mixed_snap.split(",") if x.strip() for k in args.sigmas.split(",") if k.strip()]
+    for k, mixed, tilted in grid:
+        pole._GATE_SIGMAS, pole._MIXED_SNAP, pole._TILTED_SNAP = k, bool(mixed), bool(tilted)
         tp = fp = fn = 0
         parts = []
         for name, ds in sets:
@@ -39,7 +41,7 @@ def main() -> None:
             tp, fp, fn = tp + e["tp"], fp + e["fp"], fn + e["fn"]
             parts.append(f"{Path(name).name} {e['f1']:.3f}/{s['ap50_coco']:.3f}")
         f1 = 2 * tp / max(2 * tp + fp + fn, 1)
-        print(f"k {k:g} mixed-snap {mixed}: pooled F1 {f1:.3f} (tp {tp}, fp {fp}, fn {fn}); F1/AP50 " + "; ".join(parts), flush=True)
+        print(f"k {k:g} mixed-snap {mixed} tilted-snap {tilted}: pooled F1 {f1:.3f} (tp {tp}, fp {fp}, fn {fn}); F1/AP50 " + "; ".join(parts), flush=True)
 
 
 if __name__ == "__main__":

@@ -61,6 +61,7 @@ _MIN_PLANE_ANGLE_DEG = 0.5    # bisecting planes closer than this to parallel: n
 _MIN_DEPTH_M = 0.2
 _MAX_DEPTH_M = 200.0
 _SNAP_RADIUS_AGREEMENT = 0.15  # snapped silhouettes: left and right cameras' radii within this fraction
+_TILTED_SNAP = True  # ... and then with outlines at an angle to the masks' edges (snap_edges(tilted=True))
 _MIXED_SNAP = True  # a measurement that fails the gate is retried with the edges snapped in either view
 _GATE_SIGMAS = 0.0  # the diameter gate's margin beyond the spec's range, in standard deviations of the
                     # diameter measured from edges with sigma_px noise (diameter_sigma). 0, the bare range:
@@ -415,10 +416,11 @@ def _column_medians(s: np.ndarray) -> np.ndarray:
 
 
 _SNAP_MAX_ROWS = 160  # rows read per edge (evenly spaced over its inliers): the median needs no more
+_TILTED_ROWS = 48     # rows of those a tilted line's median step is read on (snap_edges(tilted=True))
 
 
-def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ratio: float = 3.0
-               ) -> PoleSegment2D | None:
+def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ratio: float = 3.0,
+               tilted: bool = False) -> PoleSegment2D | None:
     """Move a silhouette edge that lies on a shading ramp out to the pole's real outline.
 
     A per-pixel network trained on lit concrete can leave out a pole's shadowed half: its mask then
@@ -428,6 +430,12 @@ def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ra
     taken. When the step at the edge itself is weak and, further out, the first offset whose step is at
     least ``ratio`` times it (and at least ``min_step`` of full scale) is found, the edge moves there
     (per row, to the strongest step within 2 px), and its line is refitted.
+
+    With ``tilted`` the outline may lie at an angle to the mask's edge line (a mask short of it by a few
+    pixels at one end and tens at the other): lines from every offset at the first row to every offset
+    at the last are scored by their median step, and of those that qualify the nearest (by mean offset,
+    then the strongest within 3 px of it) is taken. Slower (offsets squared); :func:`measure_pole` uses
+    it only to retry a measurement that failed the diameter gate.
 
     Returns:
         a new :class:`PoleSegment2D` with the moved edge(s), or ``None`` when neither edge moved.
@@ -460,27 +468,36 @@ def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ra
         g0 = np.nanmax(g[:5])  # offsets -2..2: the edge where the mask puts it
         if not np.isfinite(g0):
             continue
-        far = np.flatnonzero((offsets >= 4) & np.isfinite(g) & (g >= max(ratio * g0, min_step)))
-        if far.size == 0:
-            continue
-        k = far[0] + int(np.nanargmax(g[far[0]:far[0] + 4]))
-        # per row (all of them): the strongest step within 2 px of the chosen offset
-        band = np.clip(np.arange(k - 2, k + 3), 0, offsets.size - 1)
-        s_band = step(v_all[:, None], c0_all[:, None] + out_sign * offsets[band][None, :])
+        if tilted:
+            line_off = _tilted_outline(s, v, offsets, max(ratio * g0, min_step))
+            if line_off is None:
+                continue
+            lo, hi, g_line = line_off
+            span = max(float(v[-1] - v[0]), 1.0)
+            centre = np.rint(lo + (hi - lo) * (v_all - v[0]) / span).astype(int)  # per row, in pixels
+            desc = f"{lo:d}..{hi:d} px"
+        else:
+            far = np.flatnonzero((offsets >= 4) & np.isfinite(g) & (g >= max(ratio * g0, min_step)))
+            if far.size == 0:
+                continue
+            k = far[0] + int(np.nanargmax(g[far[0]:far[0] + 4]))
+            centre, g_line, desc = np.full(v_all.size, int(offsets[k])), float(g[k]), f"{int(offsets[k]):d} px"
+        # per row (all of them): the strongest step within 2 px of the chosen line
+        band = centre[:, None] + np.arange(-2, 3)[None, :]
+        s_band = step(v_all[:, None], c0_all[:, None] + out_sign * band)
         sb = np.where(np.isfinite(s_band), s_band, -1.0)
-        best = band[np.argmax(sb, 1)]
-        keep = sb.max(1) >= 0.5 * g[k]
+        best = band[np.arange(band.shape[0]), np.argmax(sb, 1)]
+        keep = sb.max(1) >= 0.5 * g_line
         if keep.sum() < _MIN_EDGE_POINTS:
             continue
-        cols = (c0_all + out_sign * offsets[best])[keep] - 0.5
+        cols = (c0_all + out_sign * best)[keep] - 0.5
         pts = np.stack([cols, v_all[keep].astype(np.float64)], 1)
         fit = _fit_line_tls(pts, _OUTLIER_FLOOR_PX)
         if fit is None or fit[1].sum() < _MIN_EDGE_POINTS or abs(fit[0][0]) <= 0.2:
             continue
         line = fit[0] / math.hypot(fit[0][0], fit[0][1])
         new_edges[name] = EdgeLine(line, pts[fit[1]], edge.side, fit[2])
-        log.debug("snap_edges: %s edge moved %d px out (step %.3f -> %.3f)", edge.side,
-                  int(offsets[k]), g0, g[k])
+        log.debug("snap_edges: %s edge moved %s out (step %.3f -> %.3f)", edge.side, desc, g0, g_line)
     if not new_edges:
         return None
     le, re_ = new_edges.get("left_edge", seg.left_edge), new_edges.get("right_edge", seg.right_edge)
@@ -488,6 +505,34 @@ def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ra
         return replace(seg, left_edge=le, right_edge=re_, alternative=None)
     vs, us = _pixels(seg.mask, seg.bbox)
     return _segment_from_edges(seg.mask, vs, us, seg.bbox, seg.centroid, le, re_, seg.touches_border)
+
+
+def _tilted_outline(s: np.ndarray, v: np.ndarray, offsets: np.ndarray, floor: float
+                    ) -> tuple[int, int, float] | None:
+    """The nearest strong step line across rows ``v``: ``(offset at the first row, at the last, its median
+    step)`` among lines whose median step (over the rows where it is on the image, at least 60 % of
+    them) reaches ``floor`` and whose far end is 4 px or more out; ``s`` is (rows, offsets) of steps."""
+    span = max(float(v[-1] - v[0]), 1.0)
+    rows = (np.linspace(0, v.size - 1, _TILTED_ROWS).round().astype(int) if v.size > _TILTED_ROWS
+            else np.arange(v.size))                                  # the line's median needs few rows
+    t = (v[rows] - v[0]) / span                                      # (rows,)
+    a = np.arange(0, offsets.size, 2)                                # every other offset: the per-row
+    n = a.size                                                       # search refines to the pixel
+    # column index along each line (a at the first row, b at the last), per row: (n, n, rows)
+    idx = np.rint(a[:, None, None] + (a[None, :, None] - a[:, None, None]) * t[None, None, :]).astype(int)
+    vals = s[rows[None, None, :], idx]                               # (n, n, rows)
+    flat = vals.reshape(n * n, -1).T                                 # (rows, n*n)
+    med = _column_medians(flat)
+    med[np.isfinite(flat).mean(0) < 0.6] = np.nan
+    lo_off, hi_off = np.meshgrid(offsets[a], offsets[a], indexing="ij")
+    lo_off, hi_off = lo_off.ravel(), hi_off.ravel()
+    ok = np.isfinite(med) & (med >= floor) & (np.maximum(lo_off, hi_off) >= 4)
+    if not ok.any():
+        return None
+    mean_off = 0.5 * (lo_off + hi_off)
+    near = ok & (mean_off <= mean_off[ok].min() + 3)
+    k = int(np.flatnonzero(near)[np.argmax(med[near])])
+    return int(lo_off[k]), int(hi_off[k]), float(med[k])
 
 
 # --------------------------------------------------------------------------------------- helpers
@@ -822,7 +867,8 @@ def measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_
     (``alternative``: holes inside the silhouette bridged or not), the other combinations are measured
     too and the first that passes the gate is returned; failing those, the silhouettes with their edges
     snapped (:func:`snap_edges`) in either view, or both, whatever sides moved, when they pass the gate
-    and the cameras' radii agree (``_MIXED_SNAP``). With ``texture`` (and both images) the axis'
+    and the cameras' radii agree (``_MIXED_SNAP``), and last with outlines at an angle to the masks'
+    edges (``snap_edges(tilted=True)``, ``_TILTED_SNAP``). With ``texture`` (and both images) the axis'
     tilt towards the cameras is then re-measured from the pole's surface texture
     (:func:`texture_axis`, :func:`fuse_texture_axis`; ``extra["axis_tilt"]`` says how it was set), and
     with ``texture_position`` also the axis point's depth along the left centroid's ray
@@ -934,6 +980,17 @@ def _measure_pole_gated(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None
             if ms.measured and ms.diameter_ok and ms.radii_agree(_SNAP_RADIUS_AGREEMENT):
                 ms.left, ms.right = left_seg, right_seg
                 ms.extra["edges_snapped"] = "mixed"
+                return ms
+    if _TILTED_SNAP and refine and left_bgr is not None and right_bgr is not None:
+        # last: outlines at an angle to the masks' edge lines, in either view or both
+        tl, tr = snap_edges(left_seg, left_bgr, tilted=True), snap_edges(right_seg, right_bgr, tilted=True)
+        combos = [(tl or left_seg, tr or right_seg)] if tl is not None or tr is not None else []
+        combos += [(tl, right_seg), (left_seg, tr)] if tl is not None and tr is not None else []
+        for ls, rs in combos:
+            ms = _measure_pole(ls, rs, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
+            if ms.measured and ms.diameter_ok and ms.radii_agree(_SNAP_RADIUS_AGREEMENT):
+                ms.left, ms.right = left_seg, right_seg
+                ms.extra["edges_snapped"] = "tilted"
                 return ms
     return m
 

@@ -299,6 +299,7 @@ def test_gate_failure_is_retried_with_edges_snapped_on_different_sides(scene, ri
     right = describe_segment(cut(scene.right_pole, "left", 6))
     _, d_true = _truth_at_centroid(rig, scene.pole, describe_segment(scene.left_pole).centroid)
     spec = PoleSpec(name="this pole", diameter_min_m=d_true - 0.02, diameter_max_m=d_true + 0.02)
+    monkeypatch.setattr(P, "_TILTED_SNAP", False)  # (the later retry, tested below, would find it too)
     monkeypatch.setattr(P, "_MIXED_SNAP", False)
     off = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, spec)
     assert off.diameter_ok is False
@@ -307,6 +308,36 @@ def test_gate_failure_is_retried_with_edges_snapped_on_different_sides(scene, ri
     assert m.diameter_ok is True and m.extra["edges_snapped"] == "mixed"
     assert abs(m.diameter - d_true) < 0.01
     assert m.left.bbox == left.bbox and m.right.bbox == right.bbox  # the 2D report stays the masks'
+
+
+def test_gate_failure_is_retried_with_a_tilted_outline(scene, rig, monkeypatch):
+    """Masks short of the right outline by 2 px at the top row to 24 px at the bottom, in both views
+    (synth-val scene 24: a pole in shadow against the sky): the fixed-offset snap smears that outline,
+    the measurement fails a spec of the true diameter +- 2 cm; the tilted search finds it."""
+    from polenet.runtime import pole as P
+
+    def cut(mask, lo, hi):
+        out = mask.astype(bool).copy()
+        rows = np.flatnonzero(out.any(1))
+        for v in rows:
+            n = int(round(lo + (hi - lo) * (v - rows[0]) / max(rows[-1] - rows[0], 1)))
+            c = np.flatnonzero(out[v])
+            if n and c.size > 2 * n:
+                out[v, c[-n:]] = False
+        return out
+
+    full = describe_segment(scene.left_pole)
+    left = describe_segment(cut(scene.left_pole, 2, 24))
+    right = describe_segment(cut(scene.right_pole, 2, 24))
+    _, d_true = _truth_at_centroid(rig, scene.pole, full.centroid)
+    spec = PoleSpec(name="this pole", diameter_min_m=d_true - 0.02, diameter_max_m=d_true + 0.02)
+    monkeypatch.setattr(P, "_TILTED_SNAP", False)
+    off = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, spec)
+    monkeypatch.setattr(P, "_TILTED_SNAP", True)
+    m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, spec)
+    assert off.diameter_ok is False
+    assert m.diameter_ok is True and m.extra["edges_snapped"] == "tilted"
+    assert abs(m.diameter - d_true) < 0.01
 
 
 def test_axis_covariance_is_honest(scene, rig):
