@@ -1,14 +1,14 @@
-"""The diameter gate's margin and retry (``polenet.runtime.pole._GATE_SIGMAS``, ``_MIXED_SNAP``): pooled F1 per value.
+"""The diameter gate's margin and retries (polenet.runtime.pole): pooled detection F1 per setting.
 
 The gate drops a measured pole whose stereo diameter lies outside the pole spec's range widened by
-``k`` standard deviations of the measurement (``diameter_sigma``); ``--mixed-snap 1`` retries a gate
-failure with the edges snapped in either view (``_MIXED_SNAP``), ``--tilted-snap 1`` then with outlines
-at an angle to the masks' edges (``_TILTED_SNAP``). For each pair of values this runs a
-model through ``polenet evaluate``'s matching on every set and prints per set F1 / AP50 and the pooled
-F1. Choose on validation sets, never on the sets the figures are reported on.
+``k`` (``_GATE_SIGMAS``) standard deviations of the measurement (``diameter_sigma``); ``--mixed-snap 1``
+retries a gate failure with the edges snapped in either view (``_MIXED_SNAP``), ``--tilted-snap 1`` then
+with outlines at an angle to the masks' edges (``_TILTED_SNAP``). For each setting this runs a model
+through ``polenet evaluate``'s matching on every set and prints per set F1 / AP50 and the pooled F1.
+Choose on validation sets, never on the sets the figures are reported on.
 
     python benchmarks/diameter_gate.py datasets/synth-val datasets/close-val-8300 --model stereo --sigmas 0,3 \
-        --mixed-snap 0,1
+        --mixed-snap 0,1 --tilted-snap 0,1
 """
 from __future__ import annotations
 
@@ -41,7 +41,8 @@ def main() -> None:
             tp, fp, fn = tp + e["tp"], fp + e["fp"], fn + e["fn"]
             parts.append(f"{Path(name).name} {e['f1']:.3f}/{s['ap50_coco']:.3f}")
         f1 = 2 * tp / max(2 * tp + fp + fn, 1)
-        print(f"k {k:g} mixed-snap {mixed} tilted-snap {tilted}: pooled F1 {f1:.3f} (tp {tp}, fp {fp}, fn {fn}); F1/AP50 " + "; ".join(parts), flush=True)
+        print(f"k {k:g} mixed-snap {mixed} tilted-snap {tilted}: pooled F1 {f1:.3f} (tp {tp}, fp {fp}, fn {fn}); "
+              f"F1/AP50 {'; '.join(parts)}", flush=True)
 
 
 if __name__ == "__main__":

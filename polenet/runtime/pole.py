@@ -469,13 +469,10 @@ def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ra
         if not np.isfinite(g0):
             continue
         if tilted:
-            line_off = _tilted_outline(s, v, offsets, max(ratio * g0, min_step))
+            line_off = _tilted_outline(s, v, v_all, offsets, max(ratio * g0, min_step))
             if line_off is None:
                 continue
-            lo, hi, g_line = line_off
-            span = max(float(v[-1] - v[0]), 1.0)
-            centre = np.rint(lo + (hi - lo) * (v_all - v[0]) / span).astype(int)  # per row, in pixels
-            desc = f"{lo:d}..{hi:d} px"
+            centre, g_line, desc = line_off
         else:
             far = np.flatnonzero((offsets >= 4) & np.isfinite(g) & (g >= max(ratio * g0, min_step)))
             if far.size == 0:
@@ -507,11 +504,12 @@ def snap_edges(seg: PoleSegment2D, image: np.ndarray, min_step: float = 0.04, ra
     return _segment_from_edges(seg.mask, vs, us, seg.bbox, seg.centroid, le, re_, seg.touches_border)
 
 
-def _tilted_outline(s: np.ndarray, v: np.ndarray, offsets: np.ndarray, floor: float
-                    ) -> tuple[int, int, float] | None:
-    """The nearest strong step line across rows ``v``: ``(offset at the first row, at the last, its median
-    step)`` among lines whose median step (over the rows where it is on the image, at least 60 % of
-    them) reaches ``floor`` and whose far end is 4 px or more out; ``s`` is (rows, offsets) of steps."""
+def _tilted_outline(s: np.ndarray, v: np.ndarray, v_all: np.ndarray, offsets: np.ndarray, floor: float
+                    ) -> tuple[np.ndarray, float, str] | None:
+    """The nearest strong step line across rows ``v``, among lines whose median step (over the rows where
+    it is on the image, at least 60 % of them) reaches ``floor`` and whose far end is 4 px or more out;
+    ``s`` is (rows, offsets) of steps. Returns its offset at each of the rows ``v_all`` (pixels), its
+    median step and a description, or ``None``."""
     span = max(float(v[-1] - v[0]), 1.0)
     rows = (np.linspace(0, v.size - 1, _TILTED_ROWS).round().astype(int) if v.size > _TILTED_ROWS
             else np.arange(v.size))                                  # the line's median needs few rows
@@ -532,7 +530,9 @@ def _tilted_outline(s: np.ndarray, v: np.ndarray, offsets: np.ndarray, floor: fl
     mean_off = 0.5 * (lo_off + hi_off)
     near = ok & (mean_off <= mean_off[ok].min() + 3)
     k = int(np.flatnonzero(near)[np.argmax(med[near])])
-    return int(lo_off[k]), int(hi_off[k]), float(med[k])
+    lo, hi = int(lo_off[k]), int(hi_off[k])
+    centre = np.rint(lo + (hi - lo) * (v_all - v[0]) / span).astype(int)
+    return centre, float(med[k]), f"{lo:d}..{hi:d} px"
 
 
 # --------------------------------------------------------------------------------------- helpers
@@ -968,31 +968,30 @@ def _measure_pole_gated(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None
             alt = _measure_pole(ls, rs, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
             if alt.diameter_ok:
                 return alt
-    if _MIXED_SNAP and refine and left_bgr is not None and right_bgr is not None and (
-            snapped[0] is not None or snapped[1] is not None):
-        # the gate failed with the masks' edges: the edges snapped in either view, or both, whatever their
-        # sides, when the snapped silhouettes pass the gate and agree on the radius in both views
-        combos = [(snapped[0] or left_seg, snapped[1] or right_seg)]
-        combos += [(snapped[0], right_seg)] if snapped[0] is not None and snapped[1] is not None else []
-        combos += [(left_seg, snapped[1])] if snapped[0] is not None and snapped[1] is not None else []
+    if not (refine and left_bgr is not None and right_bgr is not None):
+        return m
+
+    def retry(sl: PoleSegment2D | None, sr: PoleSegment2D | None, how: str) -> PoleMeasurement | None:
+        """The gate failed with the masks' edges: the snapped silhouettes in both views, then each view's
+        alone, whatever sides moved; the first that passes the gate with the radii agreeing."""
+        combos = []
+        if sl is not None or sr is not None:
+            combos.append((left_seg if sl is None else sl, right_seg if sr is None else sr))
+        if sl is not None and sr is not None:
+            combos += [(sl, right_seg), (left_seg, sr)]
         for ls, rs in combos:
             ms = _measure_pole(ls, rs, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
             if ms.measured and ms.diameter_ok and ms.radii_agree(_SNAP_RADIUS_AGREEMENT):
-                ms.left, ms.right = left_seg, right_seg
-                ms.extra["edges_snapped"] = "mixed"
+                ms.left, ms.right = left_seg, right_seg  # the 2D report stays the masks'
+                ms.extra["edges_snapped"] = how
                 return ms
-    if _TILTED_SNAP and refine and left_bgr is not None and right_bgr is not None:
-        # last: outlines at an angle to the masks' edge lines, in either view or both
-        tl, tr = snap_edges(left_seg, left_bgr, tilted=True), snap_edges(right_seg, right_bgr, tilted=True)
-        combos = [(tl or left_seg, tr or right_seg)] if tl is not None or tr is not None else []
-        combos += [(tl, right_seg), (left_seg, tr)] if tl is not None and tr is not None else []
-        for ls, rs in combos:
-            ms = _measure_pole(ls, rs, left_bgr, right_bgr, rig, spec, sigma_px, method, refine)
-            if ms.measured and ms.diameter_ok and ms.radii_agree(_SNAP_RADIUS_AGREEMENT):
-                ms.left, ms.right = left_seg, right_seg
-                ms.extra["edges_snapped"] = "tilted"
-                return ms
-    return m
+        return None
+
+    found = retry(*snapped, "mixed") if _MIXED_SNAP else None
+    if found is None and _TILTED_SNAP:  # last: outlines at an angle to the masks' edge lines
+        found = retry(snap_edges(left_seg, left_bgr, tilted=True), snap_edges(right_seg, right_bgr, tilted=True),
+                      "tilted")
+    return m if found is None else found
 
 
 def _measure_pole(left_seg: PoleSegment2D, right_seg: PoleSegment2D | None, left_bgr: np.ndarray | None,

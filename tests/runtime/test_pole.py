@@ -201,7 +201,6 @@ def test_diameter_gate_margin_is_the_measurements_sigma(scene, rig, monkeypatch)
     assert measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, under).diameter_ok is False
     monkeypatch.setattr(P, "_GATE_SIGMAS", 3.0)
 
-    left, right = describe_segment(scene.left_pole), describe_segment(scene.right_pole)
     m = measure_pole(left, right, scene.left_bgr, scene.right_bgr, rig, PoleSpec())
     sd = m.extra["diameter_sigma_m"]
     z = float(m.position[2])
@@ -283,8 +282,9 @@ def test_edge_moved_in_one_view_only_is_not_used(scene, rig):
 
 def test_gate_failure_is_retried_with_edges_snapped_on_different_sides(scene, rig, monkeypatch):
     """Masks 6 px short of the outline on different sides in the two views (the left view's right edge,
-    the right view's left edge; close-val-8300 scene 30 in the validation sets): the measurement fails a spec of the true diameter +- 2 cm, and is retried
-    with the snapped silhouettes, which pass it and agree on the radius."""
+    the right view's left edge; close-val-8300 scene 30 in the validation sets): the measurement fails a
+    spec of the true diameter +- 2 cm, and is retried with the snapped silhouettes, which pass it and
+    agree on the radius."""
     from polenet.runtime import pole as P
 
     def cut(mask, side, n):  # the mask short of the outline by n px on one side
