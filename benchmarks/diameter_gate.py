@@ -13,11 +13,10 @@ Choose on validation sets, never on the sets the figures are reported on.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import polenet.runtime.pole as pole
 from polenet.data.dataset import load_dataset
-from polenet.evaluate.run import evaluate_model
+from polenet.evaluate.run import describe_pooled, pooled_counts
 
 
 def main() -> None:
@@ -33,16 +32,8 @@ def main() -> None:
             for x in args.mixed_snap.split(",") if x.strip() for k in args.sigmas.split(",") if k.strip()]
     for k, mixed, tilted in grid:
         pole._GATE_SIGMAS, pole._MIXED_SNAP, pole._TILTED_SNAP = k, bool(mixed), bool(tilted)
-        tp = fp = fn = 0
-        parts = []
-        for name, ds in sets:
-            s = evaluate_model(args.model, ds, progress=False).summary()
-            e = s["detection"]
-            tp, fp, fn = tp + e["tp"], fp + e["fp"], fn + e["fn"]
-            parts.append(f"{Path(name).name} {e['f1']:.3f}/{s['ap50_coco']:.3f}")
-        f1 = 2 * tp / max(2 * tp + fp + fn, 1)
-        print(f"k {k:g} mixed-snap {mixed} tilted-snap {tilted}: pooled F1 {f1:.3f} (tp {tp}, fp {fp}, fn {fn}); "
-              f"F1/AP50 {'; '.join(parts)}", flush=True)
+        pooled, per_set = pooled_counts(args.model, sets)
+        print(f"k {k:g} mixed-snap {mixed} tilted-snap {tilted}: {describe_pooled(pooled, per_set)}", flush=True)
 
 
 if __name__ == "__main__":

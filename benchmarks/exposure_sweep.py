@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 from polenet.data.dataset import load_dataset
-from polenet.evaluate.run import evaluate_model
+from polenet.evaluate.run import describe_pooled, pooled_counts
 from polenet.export.metadata import rewrite_metadata
 from polenet.runtime.exposure import Exposure
 from polenet.runtime.model import OnnxModel
@@ -41,16 +41,9 @@ def main() -> None:
             path = Path(tmp) / "model.onnx"
             value = None if target is None else Exposure(target, power).to_json()
             rewrite_metadata(src.path, path, {"exposure": value})
-            tp = fp = fn = 0
-            cells = []
-            for name, ds in sets:
-                s = evaluate_model(str(path), ds, progress=False).summary()
-                e = s["detection"]
-                tp, fp, fn = tp + e["tp"], fp + e["fp"], fn + e["fn"]
-                cells.append(f"{Path(name).name} {e['f1']:.3f}/{s['ap50_coco']:.3f}")
+            pooled, per_set = pooled_counts(str(path), sets)
             label = "no normalisation" if target is None else f"target {target:.2f} power {power:.2f}"
-            print(f"{label}: pooled F1 {2 * tp / max(2 * tp + fp + fn, 1):.3f} (tp {tp}, fp {fp}, fn {fn}); "
-                  f"F1/AP50 {'; '.join(cells)}", flush=True)
+            print(f"{label}: {describe_pooled(pooled, per_set)}", flush=True)
 
 
 if __name__ == "__main__":

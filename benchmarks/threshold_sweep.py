@@ -23,7 +23,7 @@ import json
 import numpy as np
 
 from polenet.data.dataset import load_dataset
-from polenet.evaluate.run import evaluate_model
+from polenet.evaluate.run import pooled_counts
 
 
 def _grid(text: str) -> list[float]:
@@ -46,13 +46,8 @@ def main() -> None:
     print(f"{', '.join(args.dataset)}: {args.model}, {sum(len(list(ds)) for _, ds in sets)} images")
     print(f"{'threshold':>9} {'P':>6} {'R':>6} {'F1':>6}  TP/FP/FN")
     for t in args.grid:
-        tp = fp = fn = 0
-        for _, ds in sets:
-            d = evaluate_model(args.model, ds, progress=False, merge=not args.no_merge, threshold=t).summary()["detection"]
-            tp, fp, fn = tp + d["tp"], fp + d["fp"], fn + d["fn"]
-        p = tp / (tp + fp) if tp + fp else float("nan")
-        r = tp / (tp + fn) if tp + fn else float("nan")
-        f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp else float("nan")  # no detection at all: NaN
+        pooled, _ = pooled_counts(args.model, sets, merge=not args.no_merge, threshold=t)
+        tp, fp, fn, p, r, f1 = (pooled[k] for k in ("tp", "fp", "fn", "precision", "recall", "f1"))  # none: NaN
         rows.append({"threshold": t, "precision": p, "recall": r, "f1": f1, "tp": tp, "fp": fp, "fn": fn})
         print(f"{t:9.2f} {p:6.3f} {r:6.3f} {f1:6.3f}  {tp}/{fp}/{fn}")
     # ties: the higher (more precise) threshold; no detection at all (F1 NaN) ranks last

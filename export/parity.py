@@ -15,12 +15,9 @@ def make_session(path: str | os.PathLike, threads: int = 2):
     """onnxruntime session as the robot runs it: ORT_ENABLE_EXTENDED, no spinning, ``threads`` threads."""
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(os.fspath(path), so, providers=["CPUExecutionProvider"])
+    from polenet.runtime.model import session_options
+
+    return ort.InferenceSession(os.fspath(path), session_options(threads), providers=["CPUExecutionProvider"])
 
 
 def parity_report(perception, path: str | os.PathLike, images: list[np.ndarray] | None = None,

@@ -730,6 +730,34 @@ def evaluate_model(model: str, dataset, bins: Sequence[tuple[float, float]] = M.
     return ModelEval(model=model, model_info=info, images=images, bins=tuple(bins), focal_baseline=fb)
 
 
+def pooled_counts(model: str, sets: Sequence[tuple[str, Any]], **kwargs) -> tuple[dict, list[tuple[str, dict]]]:
+    """One model over several labelled sets (``(name, dataset)`` pairs), its detection counts pooled.
+
+    Each set is scored by :func:`evaluate_model` (``kwargs`` go to it); the pooled precision, recall and
+    F1 are those of the summed TP / FP / FN (NaN where undefined: no detection, no labelled pole), not a
+    mean of the sets'. Returns ``(pooled, [(name, summary), ...])``, ``pooled`` with keys ``tp``, ``fp``,
+    ``fn``, ``precision``, ``recall``, ``f1``."""
+    tp = fp = fn = 0
+    per_set = []
+    for name, ds in sets:
+        s = evaluate_model(model, ds, progress=False, **kwargs).summary()
+        d = s["detection"]
+        tp, fp, fn = tp + d["tp"], fp + d["fp"], fn + d["fn"]
+        per_set.append((name, s))
+    nan = float("nan")
+    pooled = {"tp": tp, "fp": fp, "fn": fn, "precision": tp / (tp + fp) if tp + fp else nan,
+              "recall": tp / (tp + fn) if tp + fn else nan,
+              "f1": 2 * tp / (2 * tp + fp + fn) if tp + fp and tp + fn else nan}
+    return pooled, per_set
+
+
+def describe_pooled(pooled: dict, per_set: Sequence[tuple[str, dict]]) -> str:
+    """One line of :func:`pooled_counts`' result: the pooled F1 and counts, then each set's F1 / AP50."""
+    cells = "; ".join(f"{Path(name).name} {s['detection']['f1']:.3f}/{s['ap50_coco']:.3f}" for name, s in per_set)
+    return (f"pooled F1 {pooled['f1']:.3f} (tp {pooled['tp']}, fp {pooled['fp']}, fn {pooled['fn']}); "
+            f"F1/AP50 {cells}")
+
+
 def hsv_bounds_of(detector) -> dict | None:
     """The six HSV bounds in a detector's metadata (hue radians), or ``None``."""
     from polenet.evaluate.peer import peer_bounds_from

@@ -52,6 +52,22 @@ def resolve_model(model: str | os.PathLike | None) -> tuple[str, Path]:
     return path.stem, path
 
 
+def session_options(threads: int = 0):
+    """The onnxruntime session options the runtime runs every model with: extended graph optimisations
+    (``ORT_ENABLE_ALL`` measured no faster, docs/perception.md), ``threads`` intra-op threads (0: one per
+    core), intra-op threads that do not spin between runs (measured faster on 2 cores: the shared
+    NOTES-kornia-onnx.md)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.log_severity_level = 3
+    return opts
+
+
 @dataclass
 class OnnxModel:
     """An onnxruntime session over a validated polenet model.
@@ -84,14 +100,8 @@ class OnnxModel:
         data = path.read_bytes()
         if not data:
             raise InputError(path, "model file is empty")
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        opts.log_severity_level = 3
         try:
-            session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(data, sess_options=session_options(threads), providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types for corrupt/foreign files
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise InputError(path, f"not a loadable ONNX model (corrupt, truncated or foreign): {first[:200]}") from None

@@ -279,3 +279,21 @@ def test_the_datasets_pole_spec_is_the_one_evaluated_with(stereo_dataset, tmp_pa
     assert main(["evaluate", str(ds), "--model", "stereo", "--out-dir", str(tmp_path / "d"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pole-spec.yaml" in err[0]
+
+
+def test_pooled_counts_sum_the_sets(stereo_dataset):
+    """pooled_counts: the counts are the sets' sums (the same set twice: twice its counts, the same F1),
+    precision / recall / F1 come from the sums, and describe_pooled names every set."""
+    from polenet.data.dataset import load_dataset
+
+    ds = load_dataset(stereo_dataset)
+    one, _ = R.pooled_counts("opencv-peer", [("a", ds)])
+    two, per_set = R.pooled_counts("opencv-peer", [("a", ds), ("b", ds)])
+    assert (one["tp"], one["fp"], one["fn"]) == (2, 0, 0)
+    assert (two["tp"], two["fp"], two["fn"]) == (4, 0, 0)
+    assert two["precision"] == two["recall"] == two["f1"] == 1.0
+    assert [name for name, _ in per_set] == ["a", "b"]
+    strict, _ = R.pooled_counts("stereo", [("a", ds)], threshold=1.0, verify_threshold=1.0)
+    assert strict["tp"] == 0 and strict["fn"] == 2 and math.isnan(strict["f1"])
+    line = R.describe_pooled(two, per_set)
+    assert line.startswith("pooled F1 1.000 (tp 4, fp 0, fn 0)") and "a 1.000/" in line and "b 1.000/" in line

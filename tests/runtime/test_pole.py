@@ -67,7 +67,7 @@ def test_describe_segment_band():
     assert expected > 90
     assert abs(seg.axis_angle_deg - expected) < 0.3
     assert seg.axis_direction[1] < 0 and seg.axis_direction[0] > 0
-    assert abs(seg.width_px() - 30) < 1.0
+    assert abs(seg.width_px() - 31) < 0.01  # fillPoly fills both end columns: 31 px rows (100..130)
     assert not seg.touches_border and seg.has_edges
     assert 0 <= seg.axis_angle_deg < 180
 

@@ -82,3 +82,66 @@ def test_bad_channel_count_is_one_line_error(trained, tmp_path, capsys):
     out = capsys.readouterr().out.strip().splitlines()
     assert out and "--channels must be in [1, 12]" in out[-1] and "last.ckpt" in out[-1]
     assert not (tmp_path / "x.ckpt").exists()
+
+
+def test_distillation_fits_the_pruned_student_to_the_teacher(trained, tmp_path, capsys):
+    """distill_pixelnet: the loss falls, only the student's PixelNet changes, the result loads at the
+    student's width and records how it was made."""
+    import json
+
+    from polenet.train import distill_pixelnet as DP
+
+    toy, ckpt = trained
+    pruned = tmp_path / "pruned.ckpt"
+    P.prune_pixelnet(str(ckpt), str(toy), 4, str(pruned), images=3)
+    out = tmp_path / "distilled.ckpt"
+    assert DP.main([str(pruned), "--teacher", str(ckpt), "--data", str(toy), "--steps", "40", "--crop-width", "64",
+                    "--lr", "0.01", "--out", str(out)]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(report["mask_iou_with_teacher"]) == {"before", "after"}
+    start = torch.load(pruned, weights_only=True)
+    end = torch.load(out, weights_only=True)
+    assert set(start["state_dict"]) == set(end["state_dict"])
+    changed = [k for k in start["state_dict"] if not torch.equal(start["state_dict"][k], end["state_dict"][k])]
+    assert changed and all(k.startswith("net.pixelnet.") for k in changed)
+    assert end["polenet"]["distilled"]["teacher"] == str(ckpt) and end["polenet"]["distilled"]["steps"] == 40
+    assert end["polenet"]["pruned_from"]["channels"] == 12  # pruning's record is kept
+    net, _ = load_perception(str(out))
+    assert net.pixelnet.channels == 4
+
+
+def test_distil_loss_falls_and_is_zero_for_the_teacher_itself(trained):
+    import copy
+
+    from polenet.train import distill_pixelnet as DP
+
+    toy, ckpt = trained
+    teacher, _ = load_perception(str(ckpt))
+    torch.manual_seed(0)
+    batch = {"image": torch.rand(2, 3, 48, 64), "valid": torch.ones(2, 1, 48, 64), "pole_mask": torch.zeros(2, 1, 48, 64)}
+    same = copy.deepcopy(teacher)
+    losses = DP.distil(teacher, same, lambda: [batch], steps=2, lr=0.0, log_every=1)
+    assert losses == [0.0, 0.0]
+    student = copy.deepcopy(teacher)
+    with torch.no_grad():
+        for p in student.pixelnet.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    losses = DP.distil(teacher, student, lambda: [batch], steps=60, lr=0.01, log_every=20)
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_distillation_refuses_a_student_of_other_dilations(trained, tmp_path, capsys):
+    from polenet.train import distill_pixelnet as DP
+
+    import json
+
+    toy, ckpt = trained
+    cfg = load_perception(str(ckpt))[0].config()
+    cfg["pixelnet"]["stride"] = 4
+    teacher = tmp_path / "stride4.json"
+    teacher.write_text(json.dumps(cfg))
+    rc = DP.main([str(ckpt), "--teacher", str(teacher), "--data", str(toy), "--out", str(tmp_path / "x.ckpt")])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 2 and out and out[-1].startswith("polenet: error:") and "last.ckpt" in out[-1]
+    assert "differ in dilations or stride" in out[-1]
+    assert not (tmp_path / "x.ckpt").exists()
