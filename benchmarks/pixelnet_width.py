@@ -26,6 +26,8 @@ def main() -> None:
     ap.add_argument("--size", default="384x247", help="WxH the network runs at")
     ap.add_argument("--runs", type=int, default=15, help="timed rounds (each runs every width once)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--all-optimisations", action="store_true",
+                    help="ORT_ENABLE_ALL (NCHWc layouts) instead of the runtime's ORT_ENABLE_EXTENDED")
     args = ap.parse_args()
     import onnxruntime as ort
 
@@ -41,8 +43,10 @@ def main() -> None:
         buf = io.BytesIO()
         torch.onnx.export(net, (x,), buf, input_names=["image"], output_names=["logit"],
                           dynamic_axes={"image": {2: "h", 3: "w"}}, dynamo=False)
-        sessions[c] = ort.InferenceSession(buf.getvalue(), session_options(args.threads),
-                                           providers=["CPUExecutionProvider"])
+        opts = session_options(args.threads)
+        if args.all_optimisations:
+            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        sessions[c] = ort.InferenceSession(buf.getvalue(), opts, providers=["CPUExecutionProvider"])
     feed = {"image": x.numpy()}
     for s in sessions.values():
         for _ in range(3):
@@ -54,8 +58,9 @@ def main() -> None:
             s.run(None, feed)
             times[c].append(1e3 * (time.perf_counter() - t))
     macs = {c: (5 * c * 9 + (len(dil) - 1) * c * c * 9 + c) for c in sessions}
-    print(f"PixelNet alone, dilations {dil}, a {w}x{h} pair as batch 2, {args.threads} threads, {args.runs} "
-          "interleaved rounds")
+    level = "ORT_ENABLE_ALL" if args.all_optimisations else "the runtime's options"
+    print(f"PixelNet alone, dilations {dil}, a {w}x{h} pair as batch 2, {args.threads} threads, {level}, "
+          f"{args.runs} interleaved rounds")
     print(f"{'channels':>8} {'ms/pair':>8} {'p90':>8} {'MAC/px':>7}")
     for c in sessions:
         print(f"{c:>8} {np.median(times[c]):8.2f} {np.percentile(times[c], 90):8.2f} {macs[c]:>7}")

@@ -183,20 +183,15 @@ def _fit_line_tls(points: np.ndarray, floor: float, iterations: int = 4
     """
     keep = np.ones(len(points), bool)
     line = None
-    x, y = points[:, 0], points[:, 1]
     for _ in range(iterations):
-        if np.count_nonzero(keep) < 2:
+        if keep.sum() < 2:
             return None
-        px, py = x[keep], y[keep]
-        mx, my = px.mean(), py.mean()
-        dx, dy = px - mx, py - my
-        # the line's normal: the scatter matrix's eigenvector of the smaller eigenvalue, in closed form
-        # (the larger one's direction is at 0.5 atan2(2 sxy, sxx - syy)); 2.7x faster than an SVD of the
-        # centred points, the same line to 1e-12 and the same inliers (the sign of the normal may differ)
-        theta = 0.5 * math.atan2(2.0 * float(dx @ dy), float(dx @ dx) - float(dy @ dy))
-        n0, n1 = -math.sin(theta), math.cos(theta)
-        line = np.array([n0, n1, -(n0 * mx + n1 * my)])
-        r = np.abs(x * n0 + y * n1 + line[2])
+        p = points[keep]
+        mean = p.mean(0)
+        _, _, vt = np.linalg.svd(p - mean, full_matrices=False)
+        n = vt[-1]
+        line = np.array([n[0], n[1], -n @ mean])
+        r = np.abs(points @ line[:2] + line[2])
         mad = np.median(r[keep])
         new_keep = r <= max(3.0 * 1.4826 * mad, floor)
         if np.array_equal(new_keep, keep):
