@@ -16,8 +16,8 @@ network that already gives the teacher's masks:
 - Images: the student checkpoint's training data as it trains (its ``max_side``, 320 px crops, its
   exposure rule), the split by source of ``polenet train`` (held-out tenth for the report).
 
-The output is the student checkpoint with its PixelNet replaced (``polenet.distilled`` records how),
-for ``polenet train --model.init_weights`` with a config of the student's width
+The output is the student checkpoint with its PixelNet replaced (``polenet.distilled``: a list, one
+record per run), for ``polenet train --model.init_weights`` with a config of the student's width
 (configs/stereo-lite.yaml); written atomically::
 
     python -m polenet.train.prune_pixelnet TEACHER.ckpt --data D1:D2 --channels 8 --out pruned.ckpt
@@ -148,9 +148,12 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in student.pixelnet.state_dict().items():
         state[f"net.pixelnet.{k}"] = v.detach().clone().contiguous()
     new["state_dict"] = state
-    new["polenet"] = {**new.get("polenet", {}), "distilled": {
+    # a student distilled before (a second, longer run from the first's result) keeps the earlier runs' records
+    earlier = new.get("polenet", {}).get("distilled") or []
+    runs = (earlier if isinstance(earlier, list) else [earlier]) + [{
         "teacher": str(args.teacher), "steps": args.steps, "lr": args.lr, "label_weight": args.label_weight,
-        "mask_iou_with_teacher": [round(before, 4), round(after, 4)]}}
+        "mask_iou_with_teacher": [round(before, 4), round(after, 4)]}]
+    new["polenet"] = {**new.get("polenet", {}), "distilled": runs}
     with atomic_path(args.out, suffix=".ckpt") as tmp:
         torch.save(new, tmp)
     print(json.dumps({"checkpoint": str(args.out), "steps": args.steps,

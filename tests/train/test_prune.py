@@ -104,7 +104,8 @@ def test_distillation_fits_the_pruned_student_to_the_teacher(trained, tmp_path, 
     assert set(start["state_dict"]) == set(end["state_dict"])
     changed = [k for k in start["state_dict"] if not torch.equal(start["state_dict"][k], end["state_dict"][k])]
     assert changed and all(k.startswith("net.pixelnet.") for k in changed)
-    assert end["polenet"]["distilled"]["teacher"] == str(ckpt) and end["polenet"]["distilled"]["steps"] == 40
+    (run,) = end["polenet"]["distilled"]
+    assert run["teacher"] == str(ckpt) and run["steps"] == 40
     assert end["polenet"]["pruned_from"]["channels"] == 12  # pruning's record is kept
     net, _ = load_perception(str(out))
     assert net.pixelnet.channels == 4
@@ -118,7 +119,8 @@ def test_distil_loss_falls_and_is_zero_for_the_teacher_itself(trained):
     toy, ckpt = trained
     teacher, _ = load_perception(str(ckpt))
     torch.manual_seed(0)
-    batch = {"image": torch.rand(2, 3, 48, 64), "valid": torch.ones(2, 1, 48, 64), "pole_mask": torch.zeros(2, 1, 48, 64)}
+    batch = {"image": torch.rand(2, 3, 48, 64), "valid": torch.ones(2, 1, 48, 64),
+             "pole_mask": torch.zeros(2, 1, 48, 64)}
     same = copy.deepcopy(teacher)
     losses = DP.distil(teacher, same, lambda: [batch], steps=2, lr=0.0, log_every=1)
     assert losses == [0.0, 0.0]
