@@ -101,7 +101,8 @@ class OnnxModel:
         if not data:
             raise InputError(path, "model file is empty")
         try:
-            session = ort.InferenceSession(data, sess_options=session_options(threads), providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(data, sess_options=session_options(threads),
+                                           providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types for corrupt/foreign files
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise InputError(path, f"not a loadable ONNX model (corrupt, truncated or foreign): {first[:200]}") from None

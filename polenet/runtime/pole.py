@@ -61,8 +61,8 @@ _MIN_PLANE_ANGLE_DEG = 0.5    # bisecting planes closer than this to parallel: n
 _MIN_DEPTH_M = 0.2
 _MAX_DEPTH_M = 200.0
 _SNAP_RADIUS_AGREEMENT = 0.15  # snapped silhouettes: left and right cameras' radii within this fraction
-_TILTED_SNAP = True  # ... and then with outlines at an angle to the masks' edges (snap_edges(tilted=True))
 _MIXED_SNAP = True  # a measurement that fails the gate is retried with the edges snapped in either view
+_TILTED_SNAP = True  # ... and then with outlines at an angle to the masks' edges (snap_edges(tilted=True))
 _GATE_SIGMAS = 0.0  # the diameter gate's margin beyond the spec's range, in standard deviations of the
                     # diameter measured from edges with sigma_px noise (diameter_sigma). 0, the bare range:
                     # 3 and 5 were measured on the validation sets and admitted about a false pole
