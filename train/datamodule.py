@@ -137,11 +137,14 @@ class PoleImages(Dataset):
 #: ``gamma``, ``white_balance`` (per channel) log-ranges of a factor (0.3: x e^[-0.3, 0.3]);
 #: ``saturation`` log-range of the chroma's scale about the grey axis; ``hue_deg`` a rotation of the
 #: chroma about the grey axis; ``noise`` the largest Gaussian noise sigma (of full scale); ``blur`` the
-#: probability of a Gaussian blur of sigma 0.5-1.2 px. Other renderers, cameras and white balances
+#: probability of a Gaussian blur of sigma 0.5-1.2 px; ``jpeg`` the probability of a JPEG round trip at a
+#: quality drawn from 40-90 (8 x 8 block artefacts and chroma subsampling, as a compressing camera or a
+#: video link gives; after the noise, as a camera compresses what its sensor recorded; 0 by default, so the
+#: recipes written before it repeat). Other renderers, cameras and white balances
 #: than the training set's are what the robot meets: the colour stages must not learn one renderer's
 #: exact greys.
 AUGMENT_DEFAULTS = {"flip": 0.5, "brightness": 0.35, "contrast": 0.3, "gamma": 0.3, "white_balance": 0.08,
-                    "saturation": 0.4, "hue_deg": 10.0, "noise": 0.02, "blur": 0.3}
+                    "saturation": 0.4, "hue_deg": 10.0, "noise": 0.02, "blur": 0.3, "jpeg": 0.0}
 
 
 def _grey_axis_rotation(deg: float) -> torch.Tensor:
@@ -187,8 +190,21 @@ def augment_image(item: dict, p: dict, rng: np.random.Generator) -> dict:
         sd = float(rng.uniform(0.0, p["noise"]))
         gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
         img = img + sd * torch.randn(img.shape, generator=gen)
-    out["image"] = img.clamp(0.0, 1.0).contiguous()
+    img = img.clamp(0.0, 1.0)
+    if p.get("jpeg", 0.0) > 0 and rng.random() < p["jpeg"]:
+        img = _jpeg_round_trip(img, int(rng.integers(40, 91)))
+    out["image"] = img.contiguous()
     return out
+
+
+def _jpeg_round_trip(img: torch.Tensor, quality: int) -> torch.Tensor:
+    """(3, H, W) RGB in [0, 1] encoded as an 8-bit JPEG of ``quality`` by OpenCV and decoded again."""
+    rgb8 = np.rint(img.permute(1, 2, 0).numpy() * 255.0).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb8[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:  # pragma: no cover - OpenCV encodes any 8-bit 3-channel image
+        raise RuntimeError("cv2.imencode failed on a training image")
+    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return torch.from_numpy(np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1)).astype(np.float32) / 255.0)
 
 
 def exposure_rule(value) -> Exposure | None:

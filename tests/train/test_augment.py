@@ -65,3 +65,20 @@ def test_defaults_stay_in_range_and_repeat_with_the_seed():
 def test_unknown_key_is_a_clear_error():
     with pytest.raises(InputError, match="unknown augmentation keys"):
         PoleImages([], augment={"brightnes": 0.2})
+
+
+def test_jpeg_round_trip_is_a_small_blocky_change():
+    item = _item()
+    rng = np.random.default_rng(0)
+    smooth = torch.from_numpy(np.tile(np.linspace(0.2, 0.8, 32, dtype=np.float32), (3, 24, 1)))
+    item["image"] = smooth + torch.from_numpy(rng.normal(0, 0.05, (3, 24, 32)).astype(np.float32))
+    item["image"] = item["image"].clamp(0, 1)
+    out = augment_image(item, {**OFF, "jpeg": 1.0}, np.random.default_rng(0))
+    diff = (out["image"] - item["image"]).abs()
+    assert out["image"].shape == item["image"].shape and out["image"].dtype == torch.float32
+    assert 0.003 < float(diff.mean()) < 0.1  # changed, but the picture survives
+    assert torch.equal(out["pole_mask"], item["pole_mask"])
+    # the same draw repeats; probability 0 (the default) leaves the image alone
+    again = augment_image(item, {**OFF, "jpeg": 1.0}, np.random.default_rng(0))
+    assert torch.equal(out["image"], again["image"])
+    assert AUGMENT_DEFAULTS["jpeg"] == 0.0
