@@ -58,8 +58,6 @@ _MAX_MODEL_YAW_SIGMA_DEG = 1.0  # the mounting model's arm yaw must be at least 
 _MAX_MODEL_DRIFT_M = 0.01   # the mounting model may move the outermost stereo hole this far along its face normal
 _MODEL_SIGMA_M = 0.005     # the mounting model's own error (arm depth, a bolt's seat), 1 sigma
 _HOLE_CENTROID_PX = 0.3       # a hole's centroid noise, px, times its diameter in px (0.06 px at 5 px, 0.2 at 1.5)
-_ARM_REACH = 0.75            # a hole may lie this many spec arm lengths from its pole's axis (half, plus a margin
-                             # for an arm longer than its spec says)
 _MATCH_WINDOW_PX = 9.0       # NCC window side assumed for the face points' error correlation (match_points' default is now 11)
 
 
@@ -327,13 +325,6 @@ def _offset_slope(sg: np.ndarray, ci: np.ndarray, si: np.ndarray) -> tuple[float
     s_res = math.sqrt(float(np.sum(res ** 2)) / dof) if dof > 0 else float(np.max(si[inl]))
     s_res = max(s_res, 0.2 * float(np.min(si[inl])))
     return float(beta), s_res / math.sqrt(sxx)
-
-
-def reach_from_axis(points: np.ndarray, position: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """Distances (m) of 3D points (N, 3) from the line through ``position`` along ``axis`` (a pole's axis)."""
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    w = np.asarray(points, float).reshape(-1, 3) - np.asarray(position, float)
-    return np.linalg.norm(w - np.outer(w @ a, a), axis=1)
 
 
 def _closest_point_on_line(p: np.ndarray, d: np.ndarray, q: np.ndarray, e: np.ndarray) -> np.ndarray | None:
@@ -660,19 +651,6 @@ def measure_crossarm(left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: St
     out.extra["holes_model_only"] = n_model_only
     xyz = np.array(xyz_l).reshape(-1, 3)
     ok = np.all(np.isfinite(xyz), 1)
-    if pole is not None and pole.position is not None and pole.axis is not None and ok.any():
-        # an arm is bolted to its pole: no hole of it lies farther from the pole's axis than half the
-        # spec's arm length (0.75 of it allowed, and three of the hole's stereo depth errors); one that does
-        # belongs to something else (the top edge of a picture taken for an arm, a hole 0.6 m behind a
-        # false pole on a real pair)
-        reach = reach_from_axis(xyz[ok], pole.position, pole.axis)
-        sigma_z = xyz[ok, 2] ** 2 * 0.25 / (rig.focal_px * rig.baseline)
-        far = reach > _ARM_REACH * arm_spec.length_m + 3.0 * sigma_z
-        if far.any():
-            log.info("%d hole(s) %.2f-%.2f m from the pole's axis, beyond the arm's reach: dropped",
-                     int(far.sum()), float(reach[far].min()), float(reach[far].max()))
-            out.extra["holes_beyond_reach"] = int(far.sum())
-            ok[np.flatnonzero(ok)[far]] = False
     for k in np.flatnonzero(ok):
         out.holes.append({"left": left.holes[li[k]], "right": right_uv[k], "position": xyz[k]})
     if ok.sum() < _MIN_HOLES_FOR_LINE:

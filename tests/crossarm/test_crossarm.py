@@ -272,33 +272,3 @@ def test_uncertain_pole_axis_gives_way_to_the_arms_when_the_holes_are_stereo_onl
     assert _angle_deg(out.extra["pole_axis_from_arm"], pole3d.axis) < 2.0
     assert _angle_deg(out.screw_direction, arm.normal) < 3.0
     assert _angle_deg(np.cross(out.axis, pole.axis), arm.normal) > 5.0      # what the tipped axis would give
-
-
-def test_reach_from_axis_is_the_distance_to_the_line():
-    from polenet.crossarm.geometry import reach_from_axis
-
-    pts = np.array([[1.0, 5.0, 3.0], [0.0, -2.0, 0.0], [-0.3, 0.0, 0.4]])
-    d = reach_from_axis(pts, np.array([0.0, 0.0, 0.0]), np.array([0.0, 2.0, 0.0]))  # the y axis, not unit
-    assert np.allclose(d, [math.hypot(1, 3), 0.0, 0.5])
-
-
-def test_holes_beyond_the_arms_reach_of_the_pole_are_dropped(tv, rig, monkeypatch):
-    """No hole of an arm bolted to its pole lies farther from the pole's axis than (a margin over) half the
-    arm's length: with the reach shrunk to a fifth of the arm's length (0.36 m, plus three stereo depth
-    errors) the end holes of a 4 m scene go, those near the pole stay; at the default reach every hole stays."""
-    import polenet.crossarm.geometry as geo
-
-    pole = tv.standard_pole(4.0, -0.15, (-3.0, 2.0), top_y=-0.9)  # the 4 m scene above
-    scene = tv.render(rig, pole, tv.arm_on_pole(pole, pole.length - 0.35, -15.0), ss=2, seed=11)
-    full, _ = _measure(scene, rig)
-    assert full is not None and len(full.holes) >= 4 and "holes_beyond_reach" not in full.extra
-    monkeypatch.setattr(geo, "_ARM_REACH", 0.2)
-    short, _ = _measure(scene, rig)
-    spec = PoleSpec()
-    pm = measure_pole(describe_segment(scene.left_pole), describe_segment(scene.right_pole), scene.left_bgr,
-                      scene.right_bgr, rig, spec)
-    reach = geo.reach_from_axis(np.array([h["position"] for h in short.holes]), pm.position, pm.axis)
-    assert short.extra["holes_beyond_reach"] >= 1
-    assert 1 <= len(short.holes) == len(full.holes) - short.extra["holes_beyond_reach"]
-    # the end holes (0.75 m along the arm, 0.77 m from the axis) are gone, the ones at 0 and 0.40 m stay
-    assert reach.max() < 0.6 and reach.min() < 0.25
