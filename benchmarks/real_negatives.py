@@ -32,18 +32,20 @@ def main() -> int:
         print(f"polenet: error: {args.folder}: no scene folder with a calib.txt", file=sys.stderr)
         return 2
     try:
-        pairs = [(s.name, read_image(s / "im0.png"), read_image(s / "im1.png")) for s in scenes]
-        rigs = {name: StereoRig.from_middlebury(s / "calib.txt", image_size=(im.shape[1], im.shape[0]))
-                for s, (name, im, _) in zip(scenes, pairs)}
+        pairs = []
+        for s in scenes:
+            left, right = read_image(s / "im0.png"), read_image(s / "im1.png")
+            rig = StereoRig.from_middlebury(s / "calib.txt", image_size=(left.shape[1], left.shape[0]))
+            pairs.append((s.name, left, right, rig))
         dets = {m: Detector.load(m) for m in (args.model or ["stereo"])}
     except InputError as exc:
         print(f"polenet: error: {exc}", file=sys.stderr)
         return 2
     for m, det in dets.items():
         n_poles = n_arms = 0
-        for name, left, right in pairs:
+        for name, left, right, rig in pairs:
             t = time.perf_counter()
-            res = det.detect(left, right, rigs[name])
+            res = det.detect(left, right, rig)
             dt = time.perf_counter() - t
             n_poles += len(res.poles)
             n_arms += len(res.crossarms)

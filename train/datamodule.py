@@ -191,7 +191,7 @@ def augment_image(item: dict, p: dict, rng: np.random.Generator) -> dict:
         gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
         img = img + sd * torch.randn(img.shape, generator=gen)
     img = img.clamp(0.0, 1.0)
-    if p.get("jpeg", 0.0) > 0 and rng.random() < p["jpeg"]:
+    if p["jpeg"] > 0 and rng.random() < p["jpeg"]:
         img = _jpeg_round_trip(img, int(rng.integers(40, 91)))
     out["image"] = img.contiguous()
     return out
