@@ -3,8 +3,11 @@
 For every labelled pole, the best box IoU of *any* segment of the model (whatever its score), and of the
 connected components of its thresholded per-pixel probability (``pole_prob > 0.5``), by the labelled
 pole's height. A pole that no segment box covers at IoU >= 0.5 cannot be found by any classifier.
+``--thresholds 0.6,0.7,...`` adds the bound of the union of the model's segments and those of its
+segment mask cut at each higher per-pixel probability (``segment_mask AND pole_prob > t``: tighter,
+split masks as extra proposals, each scored by the model's MLP if a runtime took them).
 
-    python benchmarks/photos_box_bound.py ../shared/data/poles-real/valid --model photos [--side 640]
+    python benchmarks/photos_box_bound.py ../shared/data/poles-real/valid --model photos [--side 640] [--thresholds 0.6,0.7,0.8,0.9,0.95]
 """
 from __future__ import annotations
 
@@ -24,7 +27,9 @@ def main() -> None:
     ap.add_argument("dataset")
     ap.add_argument("--model", default="photos")
     ap.add_argument("--side", type=int, default=None, help="working size (longest side; default: the model's max_side)")
+    ap.add_argument("--thresholds", default="", help="comma-separated pole_prob cuts for the union bound")
     args = ap.parse_args()
+    cuts = [float(t) for t in args.thresholds.split(",") if t.strip()]
     ds = load_dataset(args.dataset)
     model = OnnxModel.load(args.model)
     side = args.side or model.metadata.get("max_side")
@@ -52,7 +57,14 @@ def main() -> None:
             best_prob = box_iou_matrix(gt, pb).max(1) if len(pb) else np.zeros(len(gt))
         else:
             best_prob = np.full(len(gt), np.nan)
-        rows += [(g[3] - g[1], a, b) for g, a, b in zip(gt, best_seg, best_prob)]
+        union = [seg]
+        if cuts and "pole_prob" in o:
+            for t in cuts:
+                _, st = label_top_k((o["segment_mask"] > 0) & (o["pole_prob"] > t), top_k, min_area)
+                union.append(boxes(st))
+        allb = np.concatenate(union)
+        best_union = box_iou_matrix(gt, allb).max(1) if len(allb) else np.zeros(len(gt))
+        rows += [(g[3] - g[1], a, b, c) for g, a, b, c in zip(gt, best_seg, best_prob, best_union)]
     r = np.array(rows)
     print(f"{args.dataset}: {len(r)} labelled poles, model {args.model}, working size {side}")
     print("height px   n    segment box IoU>=0.5   pole_prob>0.5 component IoU>=0.5")
@@ -61,6 +73,9 @@ def main() -> None:
         if m.any():
             print(f"{lo:>4}-{hi:<5} {m.sum():>4}   {np.mean(r[m, 1] >= 0.5):.3f}                  {np.mean(r[m, 2] >= 0.5):.3f}")
     print(f"all         {len(r):>4}   {np.mean(r[:, 1] >= 0.5):.3f}                  {np.mean(r[:, 2] >= 0.5):.3f}")
+    if cuts:
+        print(f"segments and the masks cut at pole_prob > {', '.join(f'{t:g}' for t in cuts)}: "
+              f"{np.mean(r[:, 3] >= 0.5):.3f} of the labelled poles at box IoU >= 0.5")
 
 
 if __name__ == "__main__":
