@@ -49,7 +49,7 @@ def best_f1_threshold(scores: torch.Tensor, is_pole: torch.Tensor) -> tuple[floa
 
 
 def pixel_loss(prob_or_logit: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, balance: float = 0.5,
-               dice: float = 0.0, logits: bool = False) -> torch.Tensor:
+               dice: float = 0.0, logits: bool = False, boundary: float = 0.0, boundary_px: int = 6) -> torch.Tensor:
     """Pixel loss between a pole-probability map and the labelled pole mask, all ``(B, 1, H, W)``.
 
     Class-balanced BCE: pole pixels carry the weight share ``balance`` (0.5: as much weight on the
@@ -57,9 +57,19 @@ def pixel_loss(prob_or_logit: torch.Tensor, target: torch.Tensor, valid: torch.T
     PixelNet alone (1500 steps on datasets/synth-train2, pixel IoU on synth-test at the best logit
     threshold): balance 0.5 gives 0.43 but only 0.27 at logit 0 (precision 0.28: the mask leaks into
     the walls beside the pole); balance 0.2 + dice 1 gives 0.44, and 0.40 at logit 0 (precision 0.49).
+
+    ``boundary`` > 0 multiplies the weight of the background pixels within ``boundary_px`` of a labelled
+    pole by ``1 + boundary``: the band where a mask that leaks into a wall or a cylinder beside the pole
+    goes wrong (0, the default, is the loss as before).
     """
     frac = target.mean().clamp_min(1e-3)
     w = torch.where(target > 0.5, balance / frac, (1.0 - balance) / (1 - frac).clamp_min(1e-3)) * valid
+    if not boundary >= 0 or int(boundary_px) < 1:
+        raise ValueError(f"pixel boundary weight must be >= 0 and its band >= 1 px, got {boundary}, {boundary_px}")
+    if boundary > 0:
+        k = int(boundary_px)
+        near = F.max_pool2d(target, 2 * k + 1, stride=1, padding=k) > 0.5
+        w = w * (1.0 + boundary * (near & (target < 0.5)).to(w.dtype))
     if logits:
         bce = F.binary_cross_entropy_with_logits(prob_or_logit, target, reduction="none")
         prob = torch.sigmoid(prob_or_logit)
@@ -170,6 +180,9 @@ class PoleLitModule(L.LightningModule):
             ``majority`` (default) or ``box`` (the evaluation's rule; measured worse, see there).
         pixel_balance, pixel_dice: the pixel loss (pre-training and joint fit, :func:`pixel_loss`):
             the weight share of pole pixels in the balanced BCE, and the weight of a soft Dice term.
+        pixel_boundary, pixel_boundary_px: in the joint fit's pixel loss, the background pixels within
+            ``pixel_boundary_px`` (of the training resolution) of a labelled pole weigh ``1 +
+            pixel_boundary`` times as much (:func:`pixel_loss`'s ``boundary``; 0: off, as before).
         init_weights: fine-tune: a polenet checkpoint (``.ckpt``) whose network weights (bounds,
             PixelNet, feature normaliser, MLP) start this fit, in place of ``init``, the
             pre-training and the normaliser fit; the network's configuration must be the same. The
@@ -181,7 +194,8 @@ class PoleLitModule(L.LightningModule):
                  pixel_weight: float = 1.0, pos_weight: float = 2.0, threshold: float = 0.5,
                  pretrain_steps: int = 0, pretrain_lr: float = 0.01, calibrate_threshold: bool = True,
                  lr_schedule: Literal["constant", "cosine"] = "constant", segment_target: SegmentTarget = "majority",
-                 pixel_balance: float = 0.5, pixel_dice: float = 0.0,
+                 pixel_balance: float = 0.5, pixel_dice: float = 0.0, pixel_boundary: float = 0.0,
+                 pixel_boundary_px: int = 6,
                  pretrain_schedule: Literal["constant", "onecycle"] = "constant", init_weights: str | None = None):
         super().__init__()
         self.save_hyperparameters(ignore=["net"])
@@ -386,7 +400,9 @@ class PoleLitModule(L.LightningModule):
         else:
             seg_loss = probs.sum() * 0.0
         # balanced so that a thin pole is not drowned by the street
-        pix_loss = pixel_loss(out["colour"], batch["pole_mask"], valid, self.hparams.pixel_balance, self.hparams.pixel_dice)
+        pix_loss = pixel_loss(out["colour"], batch["pole_mask"], valid, self.hparams.pixel_balance, self.hparams.pixel_dice,
+                              boundary=self.hparams.get("pixel_boundary", 0.0),
+                              boundary_px=self.hparams.get("pixel_boundary_px", 6))
         loss = seg_loss + self.hparams.pixel_weight * pix_loss
         self._last_probs = probs[seg_valid].detach().cpu()
         self._last_targets = target[seg_valid].detach().cpu()

@@ -82,3 +82,27 @@ def test_pixel_loss_balance_and_dice():
     moved[..., 15:] = 100.0
     assert torch.allclose(pixel_loss(logit, target, half, 0.2, 1.0, logits=True),
                           pixel_loss(moved, target, half, 0.2, 1.0, logits=True))
+
+
+def test_pixel_loss_boundary_weighs_the_band_beside_the_pole():
+    from polenet.train.module import pixel_loss
+
+    target = torch.zeros(1, 1, 20, 40)
+    target[:, :, :, 18:22] = 1
+    valid = torch.ones_like(target)
+    exact = torch.where(target > 0.5, 4.0, -4.0)
+    spill = exact.clone()
+    spill[:, :, :, 14:18] = 4.0   # a leak into the 4 px beside the pole
+    far = exact.clone()
+    far[:, :, :, 0:4] = 4.0       # as many wrong pixels, 14 px away
+    plain = lambda x: float(pixel_loss(x, target, valid, 0.35, logits=True))
+    band = lambda x: float(pixel_loss(x, target, valid, 0.35, logits=True, boundary=3.0, boundary_px=6))
+    assert abs(plain(spill) - plain(far)) < 1e-5          # the plain loss does not see where they are
+    assert band(spill) > plain(spill) + 0.1               # the band's pixels weigh 1 + 3 times
+    # far from the pole the wrong pixels cost what they did; the band adds only its right pixels' small BCE
+    assert abs((band(far) - plain(far)) - (band(exact) - plain(exact))) < 1e-5
+    assert band(exact) - plain(exact) < 0.02
+    assert torch.allclose(pixel_loss(spill, target, valid, 0.35, logits=True, boundary=0.0),
+                          pixel_loss(spill, target, valid, 0.35, logits=True))
+    with pytest.raises(ValueError, match="boundary"):
+        pixel_loss(spill, target, valid, 0.35, logits=True, boundary=-1.0)
