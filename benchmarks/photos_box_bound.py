@@ -49,12 +49,15 @@ def main() -> None:
         def boxes(stats):
             return np.array([[x / s, y / s, (x + bw) / s, (y + bh) / s] for x, y, bw, bh, _ in stats]).reshape(-1, 4)
 
+        def best_iou(b):
+            return box_iou_matrix(gt, b).max(1) if len(b) else np.zeros(len(gt))
+
         seg = boxes(o["stats"])
-        best_seg = box_iou_matrix(gt, seg).max(1) if len(seg) else np.zeros(len(gt))
+        best_seg = best_iou(seg)
         if "pole_prob" in o:
             _, st = label_top_k((o["pole_prob"] > 0.5).astype(np.uint8), 64, 10)
             pb = boxes(st)
-            best_prob = box_iou_matrix(gt, pb).max(1) if len(pb) else np.zeros(len(gt))
+            best_prob = best_iou(pb)
         else:
             best_prob = np.full(len(gt), np.nan)
         union = [seg]
@@ -62,8 +65,7 @@ def main() -> None:
             for t in cuts:
                 _, st = label_top_k((o["segment_mask"] > 0) & (o["pole_prob"] > t), top_k, min_area)
                 union.append(boxes(st))
-        allb = np.concatenate(union)
-        best_union = box_iou_matrix(gt, allb).max(1) if len(allb) else np.zeros(len(gt))
+        best_union = best_iou(np.concatenate(union))
         rows += [(g[3] - g[1], a, b, c) for g, a, b, c in zip(gt, best_seg, best_prob, best_union)]
     r = np.array(rows)
     print(f"{args.dataset}: {len(r)} labelled poles, model {args.model}, working size {side}")

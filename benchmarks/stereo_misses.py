@@ -79,10 +79,9 @@ def main() -> None:
 
 def _cover(box, other) -> float:
     """The fraction of ``box``'s area that ``other`` covers."""
-    w = min(box[2], other[2]) - max(box[0], other[0])
-    h = min(box[3], other[3]) - max(box[1], other[1])
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    return max(0.0, w) * max(0.0, h) / area if area > 0 else 0.0
+    inter = (max(box[0], other[0]), max(box[1], other[1]), min(box[2], other[2]), min(box[3], other[3]))
+    area = _area(box)
+    return _area(inter) / area if area > 0 else 0.0
 
 
 def _under(item, box) -> str:

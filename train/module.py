@@ -401,8 +401,7 @@ class PoleLitModule(L.LightningModule):
             seg_loss = probs.sum() * 0.0
         # balanced so that a thin pole is not drowned by the street
         pix_loss = pixel_loss(out["colour"], batch["pole_mask"], valid, self.hparams.pixel_balance, self.hparams.pixel_dice,
-                              boundary=self.hparams.get("pixel_boundary", 0.0),
-                              boundary_px=self.hparams.get("pixel_boundary_px", 6))
+                              boundary=self.hparams.pixel_boundary, boundary_px=self.hparams.pixel_boundary_px)
         loss = seg_loss + self.hparams.pixel_weight * pix_loss
         self._last_probs = probs[seg_valid].detach().cpu()
         self._last_targets = target[seg_valid].detach().cpu()
