@@ -23,6 +23,7 @@ from polenet.runtime.features import run_perception, score_segments
 from polenet.runtime.fusion import StereoFusion, candidate_features, verified
 from polenet.runtime.merge import merge_collinear
 from polenet.runtime.model import OnnxModel
+from polenet.runtime.ranker import Ranker, rank
 from polenet.runtime.result import (Candidate, CrossarmDetection, DetectionResult, HoleDetection,
                                     PoleDetection, View2D)
 from polenet.spec import PoleSpec, load_spec
@@ -103,17 +104,38 @@ class Detector:
             (default) takes the model's metadata ``exposure`` where it has one; ``None`` turns it off; or
             an :class:`~polenet.runtime.exposure.Exposure`. One gain per pair (the left image's), on the
             network's input only.
+        ranker: the second-stage proposal ranker (:mod:`polenet.runtime.ranker`): ``"model"`` (default)
+            takes the model's metadata ``ranker`` where it has one; ``None`` turns it off. With it, the
+            segments are the ranked proposals and their scores the ranker's, and the decision threshold
+            (unless given) is the ranker's; the collinear merge still decides by the model's own.
     """
 
     def __init__(self, model: OnnxModel, rig: StereoRig | None = None, spec: PoleSpec | None = None,
                  threshold: float | None = None, sigma_px: float = 0.25, verify_threshold: float | None = None,
-                 merge: bool = True, partner_threshold: float | None = None, fusion="model", exposure="model"):
+                 merge: bool = True, partner_threshold: float | None = None, fusion="model", exposure="model",
+                 ranker="model"):
         self.model = model
         self.merge = bool(merge)
         self.rig = rig
         self.spec = spec if spec is not None else load_spec(None)
         meta = model.metadata
-        self.threshold = float(threshold if threshold is not None else meta.get("decision_threshold", 0.5))
+        if isinstance(ranker, str) and ranker == "model":
+            ranker = meta.get("ranker")
+            if ranker is not None:
+                try:
+                    ranker = Ranker.from_metadata(ranker)
+                except (ValueError, KeyError, TypeError) as exc:
+                    raise InputError(model.path, f"unreadable ranker metadata: {exc}") from None
+                if not {"ranker_scores", "pole_prob"} <= set(model.output_names()):
+                    raise InputError(model.path, "metadata names a ranker but the graph has no ranker_scores "
+                                                 "or pole_prob output")
+        if ranker is not None and not isinstance(ranker, Ranker):
+            raise ValueError(f"ranker must be 'model', None or a Ranker, got {ranker!r}")
+        self.ranker = ranker
+        #: the model's own threshold: the collinear merge decides by it
+        self.segment_threshold = float(meta.get("decision_threshold", 0.5))
+        own = ranker.threshold if ranker is not None else self.segment_threshold
+        self.threshold = float(threshold if threshold is not None else own)
         # a threshold given without a verification threshold is the whole operating point: the model's
         # stored verification is for its own threshold, and is off then
         vt = verify_threshold if verify_threshold is not None else (
@@ -157,14 +179,15 @@ class Detector:
     def load(cls, model: str | os.PathLike | None = None, rig: StereoRig | None = None,
              spec: PoleSpec | str | os.PathLike | None = None, threshold: float | None = None,
              threads: int = 2, verify_threshold: float | None = None, merge: bool = True,
-             partner_threshold: float | None = None, fusion="model", exposure="model") -> "Detector":
+             partner_threshold: float | None = None, fusion="model", exposure="model",
+             ranker="model") -> "Detector":
         """Load an exported ONNX model (a file, or a shipped name: ``stereo``, ``photos``, ``hand-tuned``;
         ``None``: ``stereo``)."""
         if spec is not None and not isinstance(spec, PoleSpec):
             spec = load_spec(spec)
         return cls(OnnxModel.load(model, threads=threads), rig=rig, spec=spec, threshold=threshold,
                    verify_threshold=verify_threshold, merge=merge, partner_threshold=partner_threshold,
-                   fusion=fusion, exposure=exposure)
+                   fusion=fusion, exposure=exposure, ranker=ranker)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -176,8 +199,10 @@ class Detector:
         return self.model.metadata
 
     # ------------------------------------------------------------------ detection
-    def segments(self, images: list[np.ndarray], wl: float) -> list[_Segments]:
-        """Classified segments of images of one size (one batch through the model)."""
+    def perceive(self, images: list[np.ndarray], wl: float) -> tuple[list[dict], float]:
+        """The perception of images of one size (one batch through the model) at the model's working size,
+        each image's segments merged (:func:`~polenet.runtime.merge.merge_collinear`): per image the dict
+        of :func:`~polenet.runtime.features.run_perception`, and the scale of the working size."""
         h, w = images[0].shape[:2]
         gain = self.exposure.gain(images[0], wl) if self.exposure is not None else 1.0  # the left image's
         scale = 1.0
@@ -186,13 +211,28 @@ class Detector:
             size = (max(8, round(w * scale)), max(8, round(h * scale)))
             images = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in images]
         outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",), gain=gain)
+        if self.merge:
+            for o in outs:
+                o["labels"], o["stats"], o["scores"], _ = merge_collinear(
+                    o["labels"], o["stats"], o["scores"], self.segment_threshold, self.score_features,
+                    o.get("pole_prob"))
+        return outs, scale
+
+    def score_features(self, features: np.ndarray) -> np.ndarray:
+        """The model's own classifier on segment features."""
+        return score_segments(self.model, features)
+
+    def segments(self, images: list[np.ndarray], wl: float) -> list[_Segments]:
+        """Classified segments of images of one size (one batch through the model)."""
+        h, w = images[0].shape[:2]
+        outs, scale = self.perceive(images, wl)
         result = []
         for o in outs:
             labels, stats = o["labels"], o["stats"]
-            if self.merge:
-                labels, stats, o["scores"], _ = merge_collinear(
-                    labels, stats, o["scores"], self.threshold, lambda f: score_segments(self.model, f),
-                    o.get("pole_prob"))
+            if self.ranker is not None:
+                labels, stats, o["scores"] = rank(self.model, self.ranker, labels, stats, o["scores"],
+                                                  o["segment_mask"], o["pole_prob"], self.score_features,
+                                                  self.top_k, self.min_area)
             if scale != 1.0:
                 labels, stats = _upsample_labels(labels, stats, (w, h))
             result.append(_Segments(labels, stats, np.asarray(o["scores"], np.float64)))

@@ -59,7 +59,8 @@ def test_shipped_models_compute_only_what_the_runtime_reads(name):
 
     model = OnnxModel.load(name)
     prob = ["pole_prob"] if len(model.metadata["feature_names"]) == 11 else []
-    assert model.format == "2" and model.output_names() == ["segment_mask", *prob, "scores"]
+    ranker = ["ranker_scores"] if "ranker" in model.metadata else []  # the photos model's second stage
+    assert model.format == "2" and model.output_names() == ["segment_mask", *prob, "scores", *ranker]
     onnx = pytest.importorskip("onnx")
     graph = onnx.load(str(model.path)).graph
     inits = {t.name: tuple(t.dims) for t in graph.initializer}

@@ -1,0 +1,192 @@
+"""A second-stage proposal ranker: more, tighter segments, re-scored by a learned MLP inside the ONNX file.
+
+On real photos the model's segments are often a pole joined to what touches it (trees, wires, walls:
+boxes 1.6x the pole's width) and its MLP, fitted on segments, does not rank tighter pieces above loose
+ones (docs/evaluation.md, session 15). A model with metadata ``ranker`` adds, per image,
+
+- the components of its segment mask cut at higher per-pixel pole probabilities (``cuts``), and
+- the components of the per-pixel probability alone above ``prob_cuts`` (no colour or edge mask),
+
+to its own (merged) segments, describes every proposal by the model's features, its own score and a
+few box features (:data:`BOX_FEATURES`), and scores them with a second MLP that the file holds as a
+graph branch (input ``ranker_features``, output ``ranker_scores``; :mod:`polenet.train.fit_ranker`
+fits it). Overlapping proposals are suppressed by box IoU (``nms_iou``), higher score kept, and the
+survivors are painted into one label image, lowest score first, so that a segment owns the pixels
+it shares with a lower-scored one. NumPy and OpenCV only.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from polenet.runtime.features import FEATURE_NAMES, PIXEL_SCORE, label_top_k, segment_features
+
+__all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "ranker_scores", "rank"]
+
+#: the features the ranker adds to the model's own (in this order, after them)
+BOX_FEATURES = ("log_height", "log_width", "log_aspect", "fill", "top", "bottom", "centre_x",
+                "prob_outside", "prob_frac_09", "cut", "prob_only", "model_logit")
+
+
+@dataclass(frozen=True)
+class Ranker:
+    """A model's proposal ranker (metadata ``ranker``)."""
+
+    cuts: tuple[float, ...]
+    prob_cuts: tuple[float, ...]
+    nms_iou: float
+    threshold: float
+    features: tuple[str, ...]
+
+    def __post_init__(self):
+        for t in self.cuts + self.prob_cuts:
+            if not 0.0 <= t < 1.0:
+                raise ValueError(f"ranker cuts must be in [0, 1), got {t}")
+        if not 0.0 < self.nms_iou <= 1.0:
+            raise ValueError(f"ranker nms_iou must be in (0, 1], got {self.nms_iou}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"ranker threshold must be in (0, 1), got {self.threshold}")
+        if tuple(self.features) != feature_names():
+            raise ValueError(f"ranker features {list(self.features)} are not this runtime's {list(feature_names())}")
+
+    @classmethod
+    def from_metadata(cls, value) -> "Ranker":
+        d = json.loads(value) if isinstance(value, str) else dict(value)
+        return cls(tuple(float(t) for t in d["cuts"]), tuple(float(t) for t in d["prob_cuts"]),
+                   float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]))
+
+    def to_json(self) -> str:
+        return json.dumps({"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
+                           "threshold": self.threshold, "features": list(self.features)})
+
+
+def feature_names() -> tuple[str, ...]:
+    """The ranker's input features: the model's 11 (with the pixel score), then :data:`BOX_FEATURES`."""
+    return FEATURE_NAMES + (PIXEL_SCORE,) + BOX_FEATURES
+
+
+@dataclass
+class Proposals:
+    """One image's proposals: each a label value of one of the label images."""
+
+    label_images: list[np.ndarray]  # (H, W) int32 each
+    source: np.ndarray               # (n,) index into label_images
+    label: np.ndarray                # (n,) label value in that image
+    boxes: np.ndarray                # (n, 4) x0 y0 x1 y1 (exclusive)
+    features: np.ndarray             # (n, len(feature_names())) float32
+    own_scores: np.ndarray           # (n,) the model's score
+
+
+def _logit(p: np.ndarray) -> np.ndarray:
+    p = np.clip(np.asarray(p, np.float64), 1e-6, 1 - 1e-6)
+    return np.log(p) - np.log1p(-p)
+
+
+def make_proposals(labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, segment_mask: np.ndarray,
+                   pole_prob: np.ndarray, ranker: Ranker, score_fn: Callable[[np.ndarray], np.ndarray],
+                   top_k: int, min_area: int) -> Proposals:
+    """The model's segments (``labels``, ``stats``, ``scores``) and the cut masks' components, described.
+
+    ``score_fn`` is the model's classifier on its features (:func:`~polenet.runtime.features.score_segments`).
+    """
+    prob = np.asarray(pole_prob, np.float32)
+    h, w = labels.shape
+    seg = np.asarray(segment_mask) > 0
+    sets = [(labels, np.asarray(stats), np.asarray(scores, np.float64), 0.0, 0.0)]
+    for t, from_prob in [(t, 0.0) for t in ranker.cuts] + [(t, 1.0) for t in ranker.prob_cuts]:
+        m = (prob > t) if from_prob else (seg & (prob > t))
+        lab, st = label_top_k(m.astype(np.uint8), top_k, min_area)
+        if len(st):
+            sets.append((lab, st, None, t, from_prob))
+    images, src, ids, boxes, feats, own = [], [], [], [], [], []
+    for k, (lab, st, sc, t, from_prob) in enumerate(sets):
+        images.append(lab)
+        if not len(st):
+            continue
+        f, _ = segment_features(lab, len(st), st, prob)
+        sc = score_fn(f).astype(np.float64) if sc is None else sc
+        for i, (x, y, bw, bh, area) in enumerate(np.asarray(st, np.int64)):
+            inside = lab[y:y + bh, x:x + bw] == i + 1
+            pbox = prob[y:y + bh, x:x + bw]
+            out = pbox[~inside]
+            extra = [np.log(bh / h), np.log(bw / w), np.log(bh / bw), area / float(bw * bh), y / h, (y + bh) / h,
+                     (x + bw / 2) / w, float(out.mean()) if out.size else 0.0, float((pbox[inside] > 0.9).mean()),
+                     t, from_prob, float(_logit(sc[i]))]
+            src.append(k)
+            ids.append(i + 1)
+            boxes.append([x, y, x + bw, y + bh])
+            feats.append(np.concatenate([f[i], extra]))
+            own.append(sc[i])
+    n_f = len(feature_names())
+    return Proposals(images, np.array(src, np.int64), np.array(ids, np.int64), np.array(boxes, float).reshape(-1, 4),
+                     np.array(feats, np.float32).reshape(-1, n_f), np.array(own, np.float64))
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Indices kept by greedy non-maximum suppression (box IoU above ``iou`` suppressed), best first."""
+    from polenet.evaluate.matching import box_iou_matrix
+
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    if not len(order):
+        return order
+    ious = box_iou_matrix(boxes, boxes)
+    gone = np.zeros(len(boxes), bool)
+    keep = []
+    for i in order:
+        if not gone[i]:
+            keep.append(i)
+            gone |= ious[i] > iou
+    return np.array(keep, np.int64)
+
+
+def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kept proposals as one label image: ``labels`` (1..n by decreasing score), OpenCV ``stats``
+    ``(n, 5)`` and ``scores`` ``(n,)``. Painted lowest score first, so a proposal owns the pixels it
+    shares with a lower-scored one; a proposal left with fewer than ``min_area`` pixels is dropped."""
+    h, w = props.label_images[0].shape
+    out = np.zeros((h, w), np.int32)
+    keep = np.asarray(keep, np.int64)
+    order = keep[np.argsort(-scores[keep], kind="stable")]  # best first: label 1 is the best
+    for rank in range(len(order) - 1, -1, -1):
+        j = order[rank]
+        x0, y0, x1, y1 = (int(v) for v in props.boxes[j])
+        lab = props.label_images[props.source[j]][y0:y1, x0:x1]
+        out[y0:y1, x0:x1][lab == props.label[j]] = rank + 1
+    stats, kept, lut = [], [], np.zeros(len(order) + 1, np.int32)
+    for rank, j in enumerate(order):
+        x0, y0, x1, y1 = (int(v) for v in props.boxes[j])
+        crop = (out[y0:y1, x0:x1] == rank + 1).astype(np.uint8)
+        area = int(cv2.countNonZero(crop))
+        if area < max(1, min_area):
+            continue
+        bx, by, bw, bh = cv2.boundingRect(crop)
+        stats.append((bx + x0, by + y0, bw, bh, area))
+        kept.append(scores[j])
+        lut[rank + 1] = len(kept)
+    return lut[out], np.array(stats, np.int64).reshape(-1, 5), np.array(kept, np.float64)
+
+
+def ranker_scores(model, features: np.ndarray) -> np.ndarray:
+    """The file's ranker branch on proposal features: ``(n, R)`` float32 -> ``(n,)`` scores."""
+    session = getattr(model, "session", model)
+    feats = np.ascontiguousarray(features, np.float32)
+    if not len(feats):
+        return np.zeros(0, np.float64)
+    width = next(i.shape[1] for i in session.get_inputs() if i.name == "features")
+    return session.run(["ranker_scores"], {
+        "image": np.zeros((1, 8, 8, 3), np.float32), "white_level": np.array([255.0], np.float32),
+        "features": np.zeros((0, int(width)), np.float32), "ranker_features": feats})[0].astype(np.float64)
+
+
+def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: np.ndarray,
+         segment_mask: np.ndarray, pole_prob: np.ndarray, score_fn: Callable[[np.ndarray], np.ndarray],
+         top_k: int, min_area: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One image's segments replaced by its ranked, suppressed and painted proposals (module doc)."""
+    props = make_proposals(labels, stats, scores, segment_mask, pole_prob, ranker, score_fn, top_k, min_area)
+    s = ranker_scores(model, props.features)
+    return paint(props, nms(props.boxes, s, ranker.nms_iou), s, min_area)

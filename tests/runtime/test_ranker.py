@@ -1,0 +1,197 @@
+"""The proposal ranker (polenet.runtime.ranker): proposals, suppression, painting, its graph branch and fit."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from polenet import Detector
+from polenet.errors import InputError
+from polenet.runtime.demo import write_demo_pair
+from polenet.runtime.features import label_top_k
+from polenet.runtime.model import OnnxModel
+from polenet.runtime.ranker import BOX_FEATURES, Proposals, Ranker, feature_names, make_proposals, nms, paint
+
+
+def _ranker(**kw) -> Ranker:
+    d = dict(cuts=(0.6, 0.9), prob_cuts=(0.5,), nms_iou=0.5, threshold=0.4, features=feature_names())
+    d.update(kw)
+    return Ranker(**d)
+
+
+def test_ranker_validates_and_round_trips():
+    r = _ranker()
+    assert Ranker.from_metadata(r.to_json()) == r
+    assert Ranker.from_metadata(json.loads(r.to_json())) == r  # OnnxModel decodes JSON metadata
+    assert len(feature_names()) == 11 + len(BOX_FEATURES)
+    for bad, msg in [(dict(cuts=(1.2,)), "cuts"), (dict(nms_iou=0.0), "nms_iou"), (dict(threshold=1.0), "threshold"),
+                     (dict(features=("hu1",)), "features")]:
+        with pytest.raises(ValueError, match=msg):
+            _ranker(**bad)
+
+
+def test_nms_keeps_the_best_of_overlapping_boxes():
+    boxes = np.array([[0, 0, 10, 100], [1, 0, 11, 100], [50, 0, 60, 100], [0, 0, 10, 40]], float)
+    scores = np.array([0.5, 0.9, 0.3, 0.2])
+    assert list(nms(boxes, scores, 0.5)) == [1, 2, 3]  # box 0 overlaps 1 at IoU 0.82; box 3 is inside 1 at 0.36
+    assert list(nms(boxes, scores, 0.3)) == [1, 2]
+    assert len(nms(np.zeros((0, 4)), np.zeros(0), 0.5)) == 0
+
+
+def test_paint_gives_shared_pixels_to_the_higher_score():
+    big = np.zeros((60, 40), np.int32)
+    big[5:55, 5:30] = 1                     # a pole joined to a blob
+    small = np.zeros_like(big)
+    small[5:55, 5:12] = 1                   # the pole alone
+    props = Proposals([big, small], np.array([0, 1]), np.array([1, 1]),
+                      np.array([[5, 5, 30, 55], [5, 5, 12, 55]], float), np.zeros((2, len(feature_names())), np.float32),
+                      np.array([0.3, 0.3]))
+    labels, stats, scores = paint(props, np.array([0, 1]), np.array([0.2, 0.8]), min_area=10)
+    assert list(scores) == [0.8, 0.2]       # label 1 is the best
+    assert (labels[5:55, 5:12] == 1).all() and (labels[5:55, 12:30] == 2).all() and (labels[:5] == 0).all()
+    assert list(stats[0]) == [5, 5, 7, 50, 350] and list(stats[1]) == [12, 5, 18, 50, 900]
+    # a proposal left with fewer than min_area pixels is dropped, and the labels stay 1..n
+    labels, stats, scores = paint(props, np.array([0, 1]), np.array([0.2, 0.8]), min_area=1000)
+    assert list(scores) == [] and labels.max() == 0
+    labels, stats, scores = paint(props, np.array([0, 1]), np.array([0.9, 0.8]), min_area=10)
+    assert list(scores) == [0.9] and set(np.unique(labels)) == {0, 1}  # the pole's pixels went to the blob
+
+
+def test_proposals_add_the_tight_pole_of_a_leaking_segment():
+    """A pole (high probability) joined to a wall (lower probability): the cut at 0.9 gives the pole's own box."""
+    h, w = 120, 80
+    prob = np.zeros((h, w), np.float32)
+    prob[10:110, 20:28] = 0.97
+    prob[40:80, 28:60] = 0.7
+    seg = (prob > 0.5).astype(np.uint8)
+    labels, stats = label_top_k(seg, 16, 20)
+    calls = []
+
+    def score_fn(f):
+        calls.append(len(f))
+        return np.full(len(f), 0.25, np.float32)
+
+    p = make_proposals(labels, stats, np.array([0.6]), seg, prob, _ranker(), score_fn, 16, 20)
+    assert p.features.shape == (len(p.boxes), len(feature_names())) and p.features.dtype == np.float32
+    assert list(p.boxes[0]) == [20, 10, 60, 110] and p.own_scores[0] == 0.6  # the model's segment first
+    assert [20, 10, 28, 110] in p.boxes.tolist()    # the pole alone, from the 0.9 cut
+    assert calls and all(c >= 1 for c in calls)     # the cut proposals are scored by the model
+    f = dict(zip(feature_names(), p.features[0]))
+    assert f["log_height"] == pytest.approx(np.log(100 / h)) and f["cut"] == 0 and f["prob_only"] == 0
+    assert f["model_logit"] == pytest.approx(np.log(0.6 / 0.4), rel=1e-5)
+    assert f["fill"] == pytest.approx((800 + 1280) / (40 * 100))
+    last = dict(zip(feature_names(), p.features[-1]))
+    assert last["prob_only"] == 1 and last["cut"] == pytest.approx(0.5)
+
+
+@pytest.fixture(scope="module")
+def ranked(tmp_path_factory) -> tuple[Path, dict, dict, Ranker]:
+    """The shipped photos network with a ranker branch of known weights."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("torch")
+    from polenet.train.fit_ranker import add_branch
+
+    rng = np.random.default_rng(0)
+    r = len(feature_names())
+    norm = {"mean": rng.normal(size=r), "std": rng.uniform(0.5, 2, r)}
+    state = {"0.weight": rng.normal(size=(10, r)) * 0.3, "0.bias": rng.normal(size=10),
+             "2.weight": rng.normal(size=(1, 10)), "2.bias": rng.normal(size=1)}
+    ranker = _ranker(threshold=0.3)
+    out = tmp_path_factory.mktemp("ranked") / "photos-ranked.onnx"
+    src = OnnxModel.load("photos")
+    add_branch(Path(src.path), out, norm, state, ranker, {"source_sha256": src.sha256})
+    return out, norm, state, ranker
+
+
+def test_graph_branch_equals_the_numpy_mlp(ranked):
+    from polenet.runtime.ranker import ranker_scores
+    from polenet.train.fit_ranker import mlp_numpy
+
+    out, norm, state, ranker = ranked
+    model = OnnxModel.load(str(out))
+    x = np.random.default_rng(1).normal(size=(37, len(feature_names()))).astype(np.float32)
+    np.testing.assert_allclose(ranker_scores(model, x), mlp_numpy(norm, state, x.astype(np.float64)), atol=1e-5)
+    assert len(ranker_scores(model, x[:0])) == 0
+    assert Ranker.from_metadata(model.metadata["ranker"]) == ranker
+    src = OnnxModel.load("photos")  # every other entry is the source's
+    strip = lambda m: {k: v for k, v in m.items() if not k.startswith("ranker")}  # noqa: E731
+    assert strip(model.metadata) == strip(src.metadata)
+    # the branch replaced the source's own (the shipped photos model has one): one input and output more
+    import onnx
+
+    assert [i.name for i in onnx.load(str(out)).graph.input] == ["image", "white_level", "features", "ranker_features"]
+    assert model.input_names() == ["image", "white_level", "features"]  # the ranker's input is optional
+    assert [i.name for i in model.session.get_overridable_initializers()] == ["ranker_features"]
+    assert model.output_names()[-1] == "ranker_scores" and model.output_names().count("ranker_scores") == 1
+
+
+def test_detector_uses_the_ranker_and_without_it_is_unchanged(ranked, tmp_path):
+    out, _, _, ranker = ranked
+    img = cv2.imread(str(write_demo_pair(tmp_path / "demo") / "left.png"))
+    det = Detector.load(str(out))
+    assert det.ranker == ranker and det.threshold == ranker.threshold
+    assert det.segment_threshold == OnnxModel.load("photos").metadata["decision_threshold"]
+    res = det.detect(img, None, keep_all=True)
+    assert all(p.score >= ranker.threshold for p in res.poles)
+    masks = [c.mask for c in res.candidates]
+    assert masks and sum(m.astype(int) for m in masks).max() == 1  # painted: no pixel in two segments
+    # the same file without its ranker gives the network's own segments, and its own threshold
+    plain, ref = Detector.load(str(out), ranker=None), Detector.load("photos", ranker=None)
+    assert plain.threshold == ref.threshold
+    a, b = plain.detect(img, None, keep_all=True), ref.detect(img, None, keep_all=True)
+    assert [c.bbox for c in a.candidates] == [c.bbox for c in b.candidates]
+    assert [c.score for c in a.candidates] == [c.score for c in b.candidates]
+    assert Detector.load(str(out), threshold=0.9).threshold == 0.9
+
+
+def test_a_ranker_named_without_its_branch_is_one_clear_error(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from polenet.export.metadata import rewrite_metadata
+    from polenet.train.fit_ranker import strip_branch
+
+    bare, bad = tmp_path / "bare.onnx", tmp_path / "bad.onnx"
+    m = onnx.load(str(OnnxModel.load("photos").path))
+    strip_branch(m.graph)
+    onnx.save_model(m, str(bare))
+    rewrite_metadata(bare, bad, {"ranker": _ranker().to_json()})
+    with pytest.raises(InputError, match="no ranker_scores"):
+        Detector.load(str(bad))
+    rewrite_metadata(bare, bad, {"ranker": '{"cuts": [2]}'})
+    with pytest.raises(InputError, match="unreadable ranker metadata"):
+        Detector.load(str(bad))
+
+
+def test_fit_recovers_a_separable_rule():
+    pytest.importorskip("torch")
+    from polenet.train.fit_ranker import fit, mlp_numpy
+
+    rng = np.random.default_rng(0)
+    items = []
+    for _ in range(20):
+        x = rng.normal(size=(30, len(feature_names()))).astype(np.float32)
+        items.append({"features": x, "iou": np.where(x[:, 3] + x[:, 15] > 1.0, 0.8, 0.1)})
+    norm, states = fit(items, 10)
+    x = np.concatenate([it["features"] for it in items]).astype(np.float64)
+    y = np.concatenate([it["iou"] >= 0.5 for it in items])
+    p = mlp_numpy(norm, states[max(states)], x)
+    assert ((p > 0.5) == y).mean() > 0.97
+    with pytest.raises(InputError, match="both kinds"):
+        fit([{"features": x[:5].astype(np.float32), "iou": np.zeros(5)}], 10)
+
+
+def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from polenet.train.fit_ranker import main
+
+    out = tmp_path / "x.onnx"
+    assert main(["photos", "--data", str(tmp_path / "none"), "--out", str(out)]) == 2
+    assert "dataset folder does not exist" in capsys.readouterr().out
+    assert main(["hand-tuned", "--data", str(tmp_path), "--out", str(out)]) == 2
+    assert "pixel-score model" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["photos", "--data", str(tmp_path), "--out", str(out), "--cuts", "0.5,1.5"])
+    assert "--cuts" in capsys.readouterr().err
+    assert not out.exists()  # nothing half-written

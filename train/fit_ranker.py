@@ -1,0 +1,253 @@
+"""Fit a model's proposal ranker (:mod:`polenet.runtime.ranker`) on labelled images and store it in the file.
+
+The model (a pixel-score model: it has ``pole_prob``) is run on every labelled image as the detector
+runs it (working size, exposure, collinear merge); each image's proposals (its segments and the
+components of the cut masks) are described and labelled pole / not pole by box IoU >= 0.5 with a
+labelled pole. An MLP of the seeds' shape (``--hidden`` tanh units, a sigmoid; its input normalisation
+inside) is fitted on the proposals of four fifths of the images (split by the image's path in its
+data set, up to a ``.rf.`` in its name, so that augmented copies of a photo stay together; seeds fixed); its number of epochs, the suppression
+IoU and the decision threshold (best F1 after suppression) are chosen on the last fifth. The output is
+a copy of the ONNX file with the ranker as a graph branch (input ``ranker_features``, optional: it
+defaults to no rows; output ``ranker_scores``) and metadata ``ranker`` / ``ranker_fit``, written
+atomically; the rest of the graph is unchanged.
+
+    python -m polenet.train.fit_ranker photos --data ../shared/data/poles-real/train --out photos-ranked.onnx
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from polenet.errors import InputError
+from polenet.runtime.ranker import Ranker, feature_names, make_proposals, nms
+
+log = logging.getLogger(__name__)
+
+EPOCHS = (10, 20, 40, 80, 160)
+NMS_IOUS = (0.3, 0.5, 0.7)
+
+
+def _relative(path, root) -> str:
+    """``path`` relative to its data set's folder, as text (the same split wherever the data lie)."""
+    try:
+        return Path(path).resolve().relative_to(Path(root).resolve()).as_posix()
+    except ValueError:
+        return Path(path).name
+
+
+def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
+    """Per labelled image: proposal ``boxes``, ``features``, best ``iou`` with a labelled pole, the
+    labelled ``gt`` boxes (all at the model's working size) and the photo's ``group`` name."""
+    from polenet import Detector
+    from polenet.data.dataset import load_dataset
+    from polenet.evaluate.matching import box_iou_matrix
+    from polenet.imageio import read_image, white_level
+
+    det = Detector.load(model, ranker=None)
+    if "pole_prob" not in det.model.output_names():
+        raise InputError(det.model.path, "the ranker needs a pixel-score model (a pole_prob output)")
+    items = []
+    for path in datasets:
+        ds = load_dataset(path)
+        for item in ds:
+            img = read_image(item.path)
+            outs, s = det.perceive([img], white_level(img))
+            o = outs[0]
+            p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], ranker,
+                               det.score_features, det.top_k, det.min_area)
+            gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4) * s
+            iou = box_iou_matrix(p.boxes, gt).max(1) if len(p.boxes) and len(gt) else np.zeros(len(p.boxes))
+            items.append({"boxes": p.boxes, "features": p.features, "iou": iou, "gt": gt,
+                          "group": re.split(r"\.rf\.", _relative(item.path, ds.root))[0]})
+        log.info("%s: %d images so far", path, len(items))
+    if not items:
+        raise InputError(datasets[0], "no labelled images to fit the ranker on")
+    return items
+
+
+def average_precision(items: list[dict], key: str, nms_iou: float) -> tuple[float, float, float]:
+    """AP50 (COCO interpolation, the evaluation's greedy matching) after suppression, and the best F1
+    with its threshold."""
+    from polenet.evaluate import metrics as M
+    from polenet.evaluate.matching import match_detections
+
+    scores, tps, n_gt = [], [], 0
+    for it in items:
+        n_gt += len(it["gt"])
+        keep = nms(it["boxes"], it[key], nms_iou)
+        m = match_detections(it[key][keep], it["boxes"][keep].reshape(-1, 4), it["gt"])
+        scores += list(it[key][keep])
+        tps += list(m.pred_to_gt >= 0)
+    s, t = np.array(scores), np.array(tps, bool)
+    order = np.argsort(-s, kind="stable")
+    tp = np.cumsum(t[order])
+    f1 = 2 * tp / (np.arange(1, len(s) + 1) + n_gt) if len(s) else np.zeros(1)
+    i = int(np.argmax(f1))
+    return M.average_precision_coco(scores, tps, n_gt), float(f1[i]), float(s[order][i]) if len(s) else 0.5
+
+
+def fit(items: list[dict], hidden: int, seed: int = 0) -> tuple[dict, dict]:
+    """Fit the MLP on ``items``' proposals; returns the normalisation (``mean``, ``std``) and a state per
+    epoch of :data:`EPOCHS`."""
+    import torch
+
+    torch.manual_seed(seed)
+    x = np.concatenate([it["features"] for it in items]).astype(np.float64)
+    y = np.concatenate([(it["iou"] >= 0.5).astype(np.float32) for it in items])
+    if not y.any() or y.all():
+        raise InputError(None, f"the ranker needs proposals of both kinds: {int(y.sum())} of {len(y)} are poles")
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    xt = torch.tensor((x - mu) / sd, dtype=torch.float32)
+    yt = torch.tensor(y)
+    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, 1))
+    opt = torch.optim.Adam(net.parameters(), lr=0.01, weight_decay=1e-4)
+    pos_weight = torch.tensor(float(np.sqrt((1 - y).sum() / y.sum())))
+    states = {}
+    for ep in range(1, max(EPOCHS) + 1):
+        perm = torch.randperm(len(xt))
+        for i in range(0, len(xt), 256):
+            idx = perm[i:i + 256]
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(net(xt[idx])[:, 0], yt[idx],
+                                                                        pos_weight=pos_weight)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if ep in EPOCHS:
+            states[ep] = {k: v.detach().numpy().astype(np.float64).copy() for k, v in net.state_dict().items()}
+    return {"mean": mu, "std": sd}, states
+
+
+def mlp_numpy(norm: dict, state: dict, x: np.ndarray) -> np.ndarray:
+    """The ranker MLP in NumPy (float64): what the graph branch computes."""
+    z = np.tanh(((x - norm["mean"]) / norm["std"]) @ state["0.weight"].T + state["0.bias"])
+    return 1.0 / (1.0 + np.exp(-(z @ state["2.weight"].T + state["2.bias"])[:, 0]))
+
+
+def _is_branch(name: str) -> bool:
+    return name.startswith("ranker/") or name in ("ranker_features", "ranker_scores")
+
+
+def strip_branch(graph) -> None:
+    """Remove a ranker branch (nodes, weights, its input and output) from an ONNX graph, in place."""
+    for field, name in ((graph.node, lambda n: any(_is_branch(o) for o in n.output)),
+                        (graph.initializer, lambda t: _is_branch(t.name)),
+                        (graph.input, lambda v: _is_branch(v.name)), (graph.output, lambda v: _is_branch(v.name))):
+        keep = [x for x in field if not name(x)]
+        del field[:]
+        field.extend(keep)
+
+
+def add_branch(src: Path, out: Path, norm: dict, state: dict, ranker: Ranker, fit_info: dict) -> None:
+    """Copy ``src`` to ``out`` with the ranker branch and its metadata (module doc); checked, atomic."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from polenet.atomic import atomic_path
+
+    model = onnx.load(os.fspath(src))
+    g = model.graph
+    strip_branch(g)  # a model that has one gets the new one instead
+    r = len(ranker.features)
+
+    def const(name, a):
+        g.initializer.append(numpy_helper.from_array(np.asarray(a, np.float32), name))
+
+    # the optional input: an initializer of the same name is its default (no rows)
+    g.input.append(helper.make_tensor_value_info("ranker_features", TensorProto.FLOAT, ["ranker_n", r]))
+    const("ranker_features", np.zeros((0, r)))
+    const("ranker/mean", norm["mean"])
+    const("ranker/std", norm["std"])
+    const("ranker/w1", state["0.weight"].T)
+    const("ranker/b1", state["0.bias"])
+    const("ranker/w2", state["2.weight"].T)
+    const("ranker/b2", state["2.bias"])
+    g.initializer.append(numpy_helper.from_array(np.array([-1], np.int64), "ranker/flat"))
+    g.node.extend([
+        helper.make_node("Sub", ["ranker_features", "ranker/mean"], ["ranker/c"]),
+        helper.make_node("Div", ["ranker/c", "ranker/std"], ["ranker/z"]),
+        helper.make_node("MatMul", ["ranker/z", "ranker/w1"], ["ranker/h0"]),
+        helper.make_node("Add", ["ranker/h0", "ranker/b1"], ["ranker/h1"]),
+        helper.make_node("Tanh", ["ranker/h1"], ["ranker/h"]),
+        helper.make_node("MatMul", ["ranker/h", "ranker/w2"], ["ranker/o0"]),
+        helper.make_node("Add", ["ranker/o0", "ranker/b2"], ["ranker/o1"]),
+        helper.make_node("Sigmoid", ["ranker/o1"], ["ranker/p"]),
+        helper.make_node("Reshape", ["ranker/p", "ranker/flat"], ["ranker_scores"]),
+    ])
+    g.output.append(helper.make_tensor_value_info("ranker_scores", TensorProto.FLOAT, ["ranker_n"]))
+    keep = [(p.key, p.value) for p in model.metadata_props if p.key not in ("ranker", "ranker_fit")]
+    del model.metadata_props[:]
+    for k, v in keep + [("ranker", ranker.to_json()), ("ranker_fit", json.dumps(fit_info))]:
+        e = model.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.checker.check_model(model)
+    with atomic_path(out) as tmp:
+        onnx.save_model(model, os.fspath(tmp))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("model", help="shipped name or ONNX file (a pixel-score model)")
+    ap.add_argument("--data", action="append", required=True, help="labelled data set (repeatable)")
+    ap.add_argument("--out", required=True, help="the ONNX file to write (a copy with the ranker)")
+    ap.add_argument("--cuts", default="0.6,0.7,0.8,0.9,0.95", help="segment mask cut at these pole_prob")
+    ap.add_argument("--prob-cuts", default="0.3,0.5,0.7,0.9", help="components of pole_prob above these alone")
+    ap.add_argument("--hidden", type=int, default=10, help="hidden tanh units (the seeds': 10)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    try:
+        cuts = tuple(float(t) for t in args.cuts.split(",") if t.strip())
+        prob_cuts = tuple(float(t) for t in args.prob_cuts.split(",") if t.strip())
+        probe = Ranker(cuts, prob_cuts, 0.5, 0.5, feature_names())
+    except ValueError as exc:
+        ap.error(f"--cuts / --prob-cuts: {exc}")
+    if args.hidden < 1:
+        ap.error(f"--hidden must be >= 1, got {args.hidden}")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from polenet.runtime.model import OnnxModel
+    try:
+        src = OnnxModel.load(args.model)
+        items = collect(args.model, args.data, probe)
+        hold = [int(hashlib.md5(it["group"].encode()).hexdigest(), 16) % 5 == 0 for it in items]
+        fit_items = [it for it, h in zip(items, hold) if not h]
+        held = [it for it, h in zip(items, hold) if h]
+        if not held or not fit_items:
+            raise InputError(args.data[0], f"too few labelled images to split ({len(items)})")
+        norm, states = fit(fit_items, args.hidden, args.seed)
+        for it in held:
+            it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
+        base = average_precision(held, "own", 0.5)
+        best = None
+        for ep, st in states.items():
+            for it in held:
+                it["rank"] = mlp_numpy(norm, st, it["features"].astype(np.float64)) if len(it["features"]) else np.zeros(0)
+            for n_iou in NMS_IOUS:
+                a, f1, thr = average_precision(held, "rank", n_iou)
+                log.info("epochs %d, NMS %.1f: held-out AP50 %.3f, best F1 %.3f at %.3f", ep, n_iou, a, f1, thr)
+                if best is None or a > best[0]:
+                    best = (a, f1, thr, ep, n_iou)
+        a, f1, thr, ep, n_iou = best
+        ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names())
+        info = {"data": args.data, "images": len(items), "held_out_images": len(held),
+                "proposals": int(sum(len(it["iou"]) for it in fit_items)),
+                "positives": int(sum((it["iou"] >= 0.5).sum() for it in fit_items)), "hidden": args.hidden,
+                "epochs": ep, "seed": args.seed, "held_out_ap50": round(a, 4), "held_out_f1": round(f1, 4),
+                "held_out_ap50_model_score": round(base[0], 4), "source_sha256": src.sha256}
+        add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info)
+    except InputError as exc:
+        print(f"polenet fit_ranker: {exc}")
+        return 2
+    print(json.dumps(info))
+    print(f"wrote {args.out}: held-out AP50 {base[0]:.3f} (the model's score) -> {a:.3f} (the ranker), "
+          f"threshold {ranker.threshold:.3f}, NMS IoU {n_iou}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
