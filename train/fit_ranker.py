@@ -11,7 +11,13 @@ a copy of the ONNX file with the ranker as a graph branch (input ``ranker_featur
 defaults to no rows; output ``ranker_scores``) and metadata ``ranker`` / ``ranker_fit``, written
 atomically; the rest of the graph is unchanged.
 
-    python -m polenet.train.fit_ranker photos --data ../shared/data/poles-real/train --out photos-ranked.onnx
+``--patches S``: a convolutional ranker instead (:func:`patch_ranker`: four conv blocks over each
+proposal's S x S patch of image, mask and probability, :func:`polenet.runtime.ranker.patches`, joined to
+its features), fitted with mirror augmentation for up to 10 epochs, the epochs (2 / 4 / ... / 10) chosen
+on the held-out fifth as above; exported with torch's dynamo exporter and grafted onto the file (second
+optional input ``ranker_patches``).
+
+    python -m polenet.train.fit_ranker photos --data ../shared/data/poles-real/train --out photos-ranked.onnx [--patches 48]
 """
 from __future__ import annotations
 
@@ -26,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from polenet.errors import InputError
-from polenet.runtime.ranker import Ranker, feature_names, make_proposals, nms
+from polenet.runtime.ranker import Ranker, feature_names, make_proposals, nms, patches
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +48,7 @@ def _relative(path, root) -> str:
         return Path(path).name
 
 
-def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
+def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:  # noqa: C901
     """Per labelled image: proposal ``boxes``, ``features``, best ``iou`` with a labelled pole, the
     labelled ``gt`` boxes (all at the model's working size) and the photo's ``group`` name."""
     from polenet import Detector
@@ -64,8 +70,12 @@ def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
                                det.score_features, det.top_k, det.min_area)
             gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4) * s
             iou = box_iou_matrix(p.boxes, gt).max(1) if len(p.boxes) and len(gt) else np.zeros(len(p.boxes))
-            items.append({"boxes": p.boxes, "features": p.features, "iou": iou, "gt": gt,
-                          "group": re.split(r"\.rf\.", _relative(item.path, ds.root))[0]})
+            it = {"boxes": p.boxes, "features": p.features, "iou": iou, "gt": gt,
+                  "group": re.split(r"\.rf\.", _relative(item.path, ds.root))[0]}
+            if ranker.patch_size:
+                it["patches"] = patches(o["image"], white_level(img), o["pole_prob"], p, ranker.patch_size,
+                                        ranker.patch_context)
+            items.append(it)
         log.info("%s: %d images so far", path, len(items))
     if not items:
         raise InputError(datasets[0], "no labelled images to fit the ranker on")
@@ -130,8 +140,107 @@ def mlp_numpy(norm: dict, state: dict, x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-(z @ state["2.weight"].T + state["2.bias"])[:, 0]))
 
 
+PATCH_EPOCHS = (2, 4, 6, 8, 10)
+
+
+def patch_ranker(n_features: int, mean: np.ndarray, std: np.ndarray):
+    """The convolutional ranker: four 3x3 conv / batch norm / ReLU / 2x2 max-pool blocks (16, 32, 48, 64
+    channels) over the 5-channel patch, averaged, joined to the normalised features, then 32 tanh units and
+    a sigmoid. ``forward(features (N, R) float32, patches (N, 5, S, S) uint8) -> (N,)``."""
+    import torch
+
+    class PatchRanker(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32))
+            self.register_buffer("std", torch.tensor(std, dtype=torch.float32))
+            layers, c = [], [5, 16, 32, 48, 64]
+            for a, b in zip(c[:-1], c[1:]):
+                layers += [torch.nn.Conv2d(a, b, 3, padding=1), torch.nn.BatchNorm2d(b), torch.nn.ReLU(),
+                           torch.nn.MaxPool2d(2)]
+            self.cnn = torch.nn.Sequential(*layers)
+            self.head = torch.nn.Sequential(torch.nn.Linear(64 + n_features, 32), torch.nn.Tanh(),
+                                            torch.nn.Linear(32, 1))
+
+        def logits(self, features, patches):
+            z = self.cnn(patches.to(torch.float32) / 255.0).mean((2, 3))
+            return self.head(torch.cat([z, (features - self.mean) / self.std], 1))[:, 0]
+
+        def forward(self, features, patches):
+            return torch.sigmoid(self.logits(features, patches))
+
+    return PatchRanker()
+
+
+def fit_patches(items: list[dict], held: list[dict], seed: int = 0) -> tuple[object, int, float, float, float]:
+    """Fit the convolutional ranker on ``items`` (mirror augmentation, Adam, batch 128); after every
+    epoch of :data:`PATCH_EPOCHS` score ``held`` and keep the best state by its AP50 over
+    :data:`NMS_IOUS`. Returns the net (at that state), its epochs, NMS IoU, AP50 and best-F1 threshold."""
+    import copy
+
+    import torch
+
+    torch.manual_seed(seed)
+    x = np.concatenate([it["features"] for it in items]).astype(np.float64)
+    y = np.concatenate([(it["iou"] >= 0.5).astype(np.float32) for it in items])
+    if not y.any() or y.all():
+        raise InputError(None, f"the ranker needs proposals of both kinds: {int(y.sum())} of {len(y)} are poles")
+    net = patch_ranker(x.shape[1], x.mean(0), x.std(0) + 1e-6)
+    f = torch.tensor(x, dtype=torch.float32)
+    p = torch.from_numpy(np.concatenate([it["patches"] for it in items]))
+    yt = torch.from_numpy(y)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3, weight_decay=1e-4)
+    pos_weight = torch.tensor(float(np.sqrt((1 - y).sum() / y.sum())))
+    best = None
+    for ep in range(1, max(PATCH_EPOCHS) + 1):
+        net.train()
+        perm = torch.randperm(len(yt))
+        for i in range(0, len(yt), 128):
+            idx = perm[i:i + 128]
+            pb = p[idx]
+            flip = torch.rand(len(idx)) < 0.5
+            pb = torch.where(flip[:, None, None, None], pb.flip(3), pb)
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(net.logits(f[idx], pb), yt[idx],
+                                                                        pos_weight=pos_weight)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if ep not in PATCH_EPOCHS:
+            continue
+        net.eval()
+        with torch.no_grad():
+            for it in held:
+                it["rank"] = (net(torch.tensor(it["features"]), torch.from_numpy(it["patches"])).numpy()
+                              .astype(np.float64) if len(it["features"]) else np.zeros(0))
+        for n_iou in NMS_IOUS:
+            a, f1, thr = average_precision(held, "rank", n_iou)
+            log.info("patch ranker, epochs %d, NMS %.1f: held-out AP50 %.3f, best F1 %.3f at %.3f", ep, n_iou, a, f1, thr)
+            if best is None or a > best[0]:
+                best = (a, f1, thr, ep, n_iou, copy.deepcopy(net.state_dict()))
+    a, f1, thr, ep, n_iou, state = best
+    net.load_state_dict(state)
+    return net.eval(), ep, n_iou, a, f1, thr
+
+
+def patch_branch_proto(net, n_features: int, size: int):
+    """The convolutional ranker as an ONNX model (inputs ``ranker_features``, ``ranker_patches``, output
+    ``ranker_scores``; the dynamo exporter, opset 18, the batch dynamic)."""
+    import torch
+
+    from polenet.export.onnx_export import OPSET
+
+    example = (torch.zeros(3, n_features), torch.zeros(3, 5, size, size, dtype=torch.uint8))
+    n = torch.export.Dim("ranker_n", min=1, max=1 << 16)
+    with torch.no_grad():
+        program = torch.export.export(net, example, dynamic_shapes={"features": {0: n}, "patches": {0: n}})
+        proto = torch.onnx.export(program, dynamo=True, opset_version=OPSET,
+                                  input_names=["ranker_features", "ranker_patches"], output_names=["ranker_scores"],
+                                  report=False, verbose=False).model_proto
+    return proto
+
+
 def _is_branch(name: str) -> bool:
-    return name.startswith("ranker/") or name in ("ranker_features", "ranker_scores")
+    return name.startswith("ranker/") or name in ("ranker_features", "ranker_patches", "ranker_scores")
 
 
 def strip_branch(graph) -> None:
@@ -144,17 +253,38 @@ def strip_branch(graph) -> None:
         field.extend(keep)
 
 
-def add_branch(src: Path, out: Path, norm: dict, state: dict, ranker: Ranker, fit_info: dict) -> None:
-    """Copy ``src`` to ``out`` with the ranker branch and its metadata (module doc); checked, atomic."""
+def _graft(model, sub, ranker: Ranker) -> None:
+    """Add ``sub`` (:func:`patch_branch_proto`) to ``model``'s graph, its inner names under ``ranker/``,
+    its two inputs optional (a default of one zero row each: the branch then computes one unread score)."""
     import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import numpy_helper
 
-    from polenet.atomic import atomic_path
-
-    model = onnx.load(os.fspath(src))
+    io = ("ranker_features", "ranker_patches", "ranker_scores")
+    sub = onnx.compose.add_prefix(sub, "ranker/")
+    back = {f"ranker/{n}": n for n in io}
+    for node in sub.graph.node:
+        node.input[:] = [back.get(i, i) for i in node.input]
+        node.output[:] = [back.get(o, o) for o in node.output]
     g = model.graph
-    strip_branch(g)  # a model that has one gets the new one instead
-    r = len(ranker.features)
+    g.node.extend(sub.graph.node)
+    g.initializer.extend(sub.graph.initializer)
+    size, r = ranker.patch_size, len(ranker.features)
+    for v in sub.graph.input:
+        v.name = back.get(v.name, v.name)
+        g.input.append(v)
+    g.initializer.append(numpy_helper.from_array(np.zeros((1, r), np.float32), "ranker_features"))
+    g.initializer.append(numpy_helper.from_array(np.zeros((1, 5, size, size), np.uint8), "ranker_patches"))
+    for v in sub.graph.output:
+        v.name = back.get(v.name, v.name)
+        g.output.append(v)
+    model.functions.extend(sub.functions)
+    have = {o.domain for o in model.opset_import}
+    model.opset_import.extend([o for o in sub.opset_import if o.domain not in have])
+
+
+def _mlp_branch(g, norm: dict, state: dict, r: int) -> None:
+    """The MLP ranker as graph nodes: optional input ``ranker_features`` (default: no rows) -> ``ranker_scores``."""
+    from onnx import TensorProto, helper, numpy_helper
 
     def const(name, a):
         g.initializer.append(numpy_helper.from_array(np.asarray(a, np.float32), name))
@@ -181,6 +311,23 @@ def add_branch(src: Path, out: Path, norm: dict, state: dict, ranker: Ranker, fi
         helper.make_node("Reshape", ["ranker/p", "ranker/flat"], ["ranker_scores"]),
     ])
     g.output.append(helper.make_tensor_value_info("ranker_scores", TensorProto.FLOAT, ["ranker_n"]))
+
+
+def add_branch(src: Path, out: Path, norm: dict | None, state: dict | None, ranker: Ranker, fit_info: dict,
+               sub=None) -> None:
+    """Copy ``src`` to ``out`` with the ranker branch and its metadata (module doc); checked, atomic.
+    The branch is the MLP of ``norm`` / ``state``, or ``sub`` (:func:`patch_branch_proto`) for a patch ranker."""
+    import onnx
+
+    from polenet.atomic import atomic_path
+
+    model = onnx.load(os.fspath(src))
+    g = model.graph
+    strip_branch(g)  # a model that has one gets the new one instead
+    if sub is not None:
+        _graft(model, sub, ranker)
+    else:
+        _mlp_branch(g, norm, state, len(ranker.features))
     keep = [(p.key, p.value) for p in model.metadata_props if p.key not in ("ranker", "ranker_fit")]
     del model.metadata_props[:]
     for k, v in keep + [("ranker", ranker.to_json()), ("ranker_fit", json.dumps(fit_info))]:
@@ -200,13 +347,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--prob-cuts", default="0.3,0.5,0.7,0.9", help="components of pole_prob above these alone")
     ap.add_argument("--hidden", type=int, default=10, help="hidden tanh units (the seeds': 10)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--patches", type=int, default=0, metavar="S",
+                    help="a convolutional ranker on S x S image patches of the proposals (and their features) "
+                         "instead of the MLP on features alone (0: the MLP)")
+    ap.add_argument("--patch-context", type=float, default=0.15, help="patch margin around each box, of its size")
     args = ap.parse_args(argv)
     try:
         cuts = tuple(float(t) for t in args.cuts.split(",") if t.strip())
         prob_cuts = tuple(float(t) for t in args.prob_cuts.split(",") if t.strip())
-        probe = Ranker(cuts, prob_cuts, 0.5, 0.5, feature_names())
+        probe = Ranker(cuts, prob_cuts, 0.5, 0.5, feature_names(), args.patches, args.patch_context)
     except ValueError as exc:
-        ap.error(f"--cuts / --prob-cuts: {exc}")
+        ap.error(f"--cuts / --prob-cuts / --patches: {exc}")
     if args.hidden < 1:
         ap.error(f"--hidden must be >= 1, got {args.hidden}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -219,10 +370,18 @@ def main(argv: list[str] | None = None) -> int:
         held = [it for it, h in zip(items, hold) if h]
         if not held or not fit_items:
             raise InputError(args.data[0], f"too few labelled images to split ({len(items)})")
-        norm, states = fit(fit_items, args.hidden, args.seed)
         for it in held:
             it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
         base = average_precision(held, "own", 0.5)
+        if args.patches:
+            net, ep, n_iou, a, f1, thr = fit_patches(fit_items, held, args.seed)
+            ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
+                            args.patches, args.patch_context)
+            info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"patches": args.patches}
+            add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
+                       sub=patch_branch_proto(net, len(feature_names()), args.patches))
+            return _report(args, info, base, a, ranker, n_iou)
+        norm, states = fit(fit_items, args.hidden, args.seed)
         best = None
         for ep, st in states.items():
             for it in held:
@@ -234,15 +393,23 @@ def main(argv: list[str] | None = None) -> int:
                     best = (a, f1, thr, ep, n_iou)
         a, f1, thr, ep, n_iou = best
         ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names())
-        info = {"data": args.data, "images": len(items), "held_out_images": len(held),
-                "proposals": int(sum(len(it["iou"]) for it in fit_items)),
-                "positives": int(sum((it["iou"] >= 0.5).sum() for it in fit_items)), "hidden": args.hidden,
-                "epochs": ep, "seed": args.seed, "held_out_ap50": round(a, 4), "held_out_f1": round(f1, 4),
-                "held_out_ap50_model_score": round(base[0], 4), "source_sha256": src.sha256}
+        info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"hidden": args.hidden}
         add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info)
     except InputError as exc:
         print(f"polenet fit_ranker: {exc}")
         return 2
+    return _report(args, info, base, a, ranker, n_iou)
+
+
+def _info(args, items, held, fit_items, ep, a, f1, base, src) -> dict:
+    return {"data": args.data, "images": len(items), "held_out_images": len(held),
+            "proposals": int(sum(len(it["iou"]) for it in fit_items)),
+            "positives": int(sum((it["iou"] >= 0.5).sum() for it in fit_items)),
+            "epochs": ep, "seed": args.seed, "held_out_ap50": round(a, 4), "held_out_f1": round(f1, 4),
+            "held_out_ap50_model_score": round(base[0], 4), "source_sha256": src.sha256}
+
+
+def _report(args, info, base, a, ranker, n_iou) -> int:
     print(json.dumps(info))
     print(f"wrote {args.out}: held-out AP50 {base[0]:.3f} (the model's score) -> {a:.3f} (the ranker), "
           f"threshold {ranker.threshold:.3f}, NMS IoU {n_iou}")

@@ -129,6 +129,10 @@ class Detector:
                 if not {"ranker_scores", "pole_prob"} <= set(model.output_names()):
                     raise InputError(model.path, "metadata names a ranker but the graph has no ranker_scores "
                                                  "or pole_prob output")
+                optional = {i.name for i in model.session.get_overridable_initializers()}
+                if ranker.patch_size and "ranker_patches" not in optional:
+                    raise InputError(model.path, "metadata names a patch ranker but the graph has no "
+                                                 "ranker_patches input")
         if ranker is not None and not isinstance(ranker, Ranker):
             raise ValueError(f"ranker must be 'model', None or a Ranker, got {ranker!r}")
         self.ranker = ranker
@@ -202,7 +206,8 @@ class Detector:
     def perceive(self, images: list[np.ndarray], wl: float) -> tuple[list[dict], float]:
         """The perception of images of one size (one batch through the model) at the model's working size,
         each image's segments merged (:func:`~polenet.runtime.merge.merge_collinear`): per image the dict
-        of :func:`~polenet.runtime.features.run_perception`, and the scale of the working size."""
+        of :func:`~polenet.runtime.features.run_perception` (with the working-size ``image``), and the
+        scale of the working size."""
         h, w = images[0].shape[:2]
         gain = self.exposure.gain(images[0], wl) if self.exposure is not None else 1.0  # the left image's
         scale = 1.0
@@ -211,6 +216,8 @@ class Detector:
             size = (max(8, round(w * scale)), max(8, round(h * scale)))
             images = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in images]
         outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",), gain=gain)
+        for o, im in zip(outs, images):
+            o["image"] = im  # at the working size
         if self.merge:
             for o in outs:
                 o["labels"], o["stats"], o["scores"], _ = merge_collinear(
@@ -232,7 +239,7 @@ class Detector:
             if self.ranker is not None:
                 labels, stats, o["scores"] = rank(self.model, self.ranker, labels, stats, o["scores"],
                                                   o["segment_mask"], o["pole_prob"], self.score_features,
-                                                  self.top_k, self.min_area)
+                                                  self.top_k, self.min_area, o["image"], wl)
             if scale != 1.0:
                 labels, stats = _upsample_labels(labels, stats, (w, h))
             result.append(_Segments(labels, stats, np.asarray(o["scores"], np.float64)))

@@ -25,7 +25,8 @@ import numpy as np
 
 from polenet.runtime.features import FEATURE_NAMES, PIXEL_SCORE, label_top_k, segment_features
 
-__all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "ranker_scores", "rank"]
+__all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
+           "ranker_scores", "rank"]
 
 #: the features the ranker adds to the model's own (in this order, after them)
 BOX_FEATURES = ("log_height", "log_width", "log_aspect", "fill", "top", "bottom", "centre_x",
@@ -41,8 +42,15 @@ class Ranker:
     nms_iou: float
     threshold: float
     features: tuple[str, ...]
+    #: image patches for a convolutional ranker (input ``ranker_patches``, :func:`patches`): their side in
+    #: pixels (0: the MLP on features alone) and the context around each box
+    patch_size: int = 0
+    patch_context: float = 0.15
 
     def __post_init__(self):
+        if not (self.patch_size == 0 or 16 <= self.patch_size <= 256) or not 0.0 <= self.patch_context <= 1.0:
+            raise ValueError(f"ranker patch_size must be 0 or 16-256 and patch_context in [0, 1], got "
+                             f"{self.patch_size}, {self.patch_context}")
         for t in self.cuts + self.prob_cuts:
             if not 0.0 <= t < 1.0:
                 raise ValueError(f"ranker cuts must be in [0, 1), got {t}")
@@ -57,11 +65,13 @@ class Ranker:
     def from_metadata(cls, value) -> "Ranker":
         d = json.loads(value) if isinstance(value, str) else dict(value)
         return cls(tuple(float(t) for t in d["cuts"]), tuple(float(t) for t in d["prob_cuts"]),
-                   float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]))
+                   float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]), int(d.get("patch_size", 0)),
+                   float(d.get("patch_context", 0.15)))
 
     def to_json(self) -> str:
         return json.dumps({"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
-                           "threshold": self.threshold, "features": list(self.features)})
+                           "threshold": self.threshold, "features": list(self.features),
+                           "patch_size": self.patch_size, "patch_context": self.patch_context})
 
 
 def feature_names() -> tuple[str, ...]:
@@ -102,13 +112,19 @@ def make_proposals(labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, se
         lab, st = label_top_k(m.astype(np.uint8), top_k, min_area)
         if len(st):
             sets.append((lab, st, None, t, from_prob))
+    feats_of = [segment_features(lab, len(st), st, prob)[0] for lab, st, *_ in sets]
+    new = [k for k, (_, st, sc, *_) in enumerate(sets) if sc is None and len(st)]
+    if new:  # the model's scores of every cut's proposals in one call
+        scored = np.split(np.asarray(score_fn(np.concatenate([feats_of[k] for k in new])), np.float64),
+                          np.cumsum([len(feats_of[k]) for k in new])[:-1])
+        sets = [(lab, st, scored[new.index(k)] if k in new else sc, t, fp)
+                for k, (lab, st, sc, t, fp) in enumerate(sets)]
     images, src, ids, boxes, feats, own = [], [], [], [], [], []
     for k, (lab, st, sc, t, from_prob) in enumerate(sets):
         images.append(lab)
         if not len(st):
             continue
-        f, _ = segment_features(lab, len(st), st, prob)
-        sc = score_fn(f).astype(np.float64) if sc is None else sc
+        f = feats_of[k]
         for i, (x, y, bw, bh, area) in enumerate(np.asarray(st, np.int64)):
             inside = lab[y:y + bh, x:x + bw] == i + 1
             pbox = prob[y:y + bh, x:x + bw]
@@ -171,22 +187,51 @@ def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int
     return lut[out], np.array(stats, np.int64).reshape(-1, 5), np.array(kept, np.float64)
 
 
-def ranker_scores(model, features: np.ndarray) -> np.ndarray:
-    """The file's ranker branch on proposal features: ``(n, R)`` float32 -> ``(n,)`` scores."""
+def ranker_scores(model, features: np.ndarray, patches: np.ndarray | None = None) -> np.ndarray:
+    """The file's ranker branch on proposal features ``(n, R)`` float32 (and, for a convolutional
+    ranker, their :func:`patches` ``(n, 5, S, S)`` uint8) -> ``(n,)`` scores."""
     session = getattr(model, "session", model)
     feats = np.ascontiguousarray(features, np.float32)
     if not len(feats):
         return np.zeros(0, np.float64)
     width = next(i.shape[1] for i in session.get_inputs() if i.name == "features")
-    return session.run(["ranker_scores"], {
-        "image": np.zeros((1, 8, 8, 3), np.float32), "white_level": np.array([255.0], np.float32),
-        "features": np.zeros((0, int(width)), np.float32), "ranker_features": feats})[0].astype(np.float64)
+    feeds = {"image": np.zeros((1, 8, 8, 3), np.float32), "white_level": np.array([255.0], np.float32),
+             "features": np.zeros((0, int(width)), np.float32), "ranker_features": feats}
+    if patches is not None:
+        feeds["ranker_patches"] = np.ascontiguousarray(patches, np.uint8)
+    return session.run(["ranker_scores"], feeds)[0].astype(np.float64)
 
 
 def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: np.ndarray,
          segment_mask: np.ndarray, pole_prob: np.ndarray, score_fn: Callable[[np.ndarray], np.ndarray],
-         top_k: int, min_area: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One image's segments replaced by its ranked, suppressed and painted proposals (module doc)."""
+         top_k: int, min_area: int, image: np.ndarray | None = None, white_level: float = 255.0
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One image's segments replaced by its ranked, suppressed and painted proposals (module doc).
+    ``image`` (at the labels' size) and its ``white_level`` are needed by a convolutional ranker."""
     props = make_proposals(labels, stats, scores, segment_mask, pole_prob, ranker, score_fn, top_k, min_area)
-    s = ranker_scores(model, props.features)
+    pt = None
+    if ranker.patch_size:
+        if image is None:
+            raise ValueError("this ranker scores image patches: pass the image")
+        pt = patches(image, white_level, pole_prob, props, ranker.patch_size, ranker.patch_context)
+    s = ranker_scores(model, props.features, pt)
     return paint(props, nms(props.boxes, s, ranker.nms_iou), s, min_area)
+
+
+def patches(image: np.ndarray, white_level: float, pole_prob: np.ndarray, props: Proposals, size: int = 48,
+            context: float = 0.15) -> np.ndarray:
+    """Each proposal's image patch: ``(n, 5, size, size)`` uint8, the BGR image (scaled by ``white_level``
+    to 0-255), the proposal's mask and the per-pixel probability, over its box grown by ``context`` of
+    its size on every side, resized (area interpolation) to ``size`` x ``size``."""
+    h, w = image.shape[:2]
+    img8 = np.clip(image.astype(np.float32) * (255.0 / float(white_level)), 0, 255).astype(np.uint8)
+    prob8 = np.clip(np.asarray(pole_prob, np.float32) * 255.0, 0, 255).astype(np.uint8)
+    out = np.zeros((len(props.boxes), 5, size, size), np.uint8)
+    for j, (x0, y0, x1, y1) in enumerate(props.boxes.astype(np.int64)):
+        mx, my = max(2, int(round(context * (x1 - x0)))), max(2, int(round(context * (y1 - y0))))
+        a0, b0, a1, b1 = max(0, x0 - mx), max(0, y0 - my), min(w, x1 + mx), min(h, y1 + my)
+        lab = props.label_images[props.source[j]][b0:b1, a0:a1]
+        two = np.dstack([((lab == props.label[j]) * 255).astype(np.uint8), prob8[b0:b1, a0:a1]])
+        out[j, :3] = cv2.resize(img8[b0:b1, a0:a1], (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
+        out[j, 3:] = cv2.resize(two, (size, size), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
+    return out

@@ -194,4 +194,63 @@ def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["photos", "--data", str(tmp_path), "--out", str(out), "--cuts", "0.5,1.5"])
     assert "--cuts" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["photos", "--data", str(tmp_path), "--out", str(out), "--patches", "8"])
+    assert "patch_size must be 0 or 16-256" in capsys.readouterr().err
     assert not out.exists()  # nothing half-written
+
+
+def test_patches_hold_the_image_the_mask_and_the_probability():
+    from polenet.runtime.ranker import patches
+
+    h, w = 100, 60
+    img = np.zeros((h, w, 3), np.uint16)
+    img[:, :, 2] = 4095                      # a 12-bit red image
+    prob = np.zeros((h, w), np.float32)
+    prob[20:80, 20:30] = 1.0
+    lab = np.zeros((h, w), np.int32)
+    lab[20:80, 20:30] = 1
+    props = Proposals([lab], np.array([0]), np.array([1]), np.array([[20, 20, 30, 80]], float),
+                      np.zeros((1, len(feature_names())), np.float32), np.array([0.5]))
+    p = patches(img, 4095.0, prob, props, size=32, context=0.25)
+    assert p.shape == (1, 5, 32, 32) and p.dtype == np.uint8
+    assert (p[0, 2] == 255).all() and (p[0, :2] == 0).all()   # BGR scaled by the white level
+    # the box grown by a quarter of its size each side (2.5 px -> 3 of 10 across, 15 of 60 down): the
+    # mask fills the middle, the margin is empty
+    assert p[0, 3, 16, 16] == 255 and p[0, 3, 16, 0] == 0 and p[0, 3, 0, 16] == 0
+    np.testing.assert_array_equal(p[0, 3], p[0, 4])
+    with pytest.raises(ValueError, match="patch_size"):
+        _ranker(patch_size=8)
+
+
+def test_a_patch_ranker_branch_equals_its_torch_network(ranked, tmp_path):
+    """The convolutional ranker exported and grafted onto the file: onnxruntime equals torch; the detector
+    feeds it patches; a refit replaces it (the MLP file of the fixture is the source)."""
+    torch = pytest.importorskip("torch")
+    from polenet.runtime.ranker import ranker_scores
+    from polenet.train.fit_ranker import add_branch, patch_branch_proto, patch_ranker
+
+    src, *_ = ranked
+    r = len(feature_names())
+    rng = np.random.default_rng(2)
+    torch.manual_seed(0)
+    net = patch_ranker(r, rng.normal(size=r), rng.uniform(0.5, 2, r)).eval()
+    ranker = _ranker(patch_size=32, threshold=0.2)
+    out = tmp_path / "patch.onnx"
+    add_branch(src, out, None, None, ranker, {}, sub=patch_branch_proto(net, r, 32))
+    model = OnnxModel.load(str(out))
+    x = rng.normal(size=(9, r)).astype(np.float32)
+    p = rng.integers(0, 256, (9, 5, 32, 32)).astype(np.uint8)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(x), torch.from_numpy(p)).numpy()
+    np.testing.assert_allclose(ranker_scores(model, x, p), ref, atol=1e-5)
+    assert Ranker.from_metadata(model.metadata["ranker"]) == ranker
+    assert model.output_names().count("ranker_scores") == 1
+    assert {i.name for i in model.session.get_overridable_initializers()} == {"ranker_features", "ranker_patches"}
+    img = cv2.imread(str(write_demo_pair(tmp_path / "demo") / "left.png"))
+    res = Detector.load(str(out)).detect(img, None, keep_all=True)
+    assert res.candidates and all(0.0 <= c.score <= 1.0 for c in res.candidates)
+    # the network's own outputs are untouched by the graft
+    plain = Detector.load(str(out), ranker=None).detect(img, None, keep_all=True)
+    ref_plain = Detector.load("photos", ranker=None).detect(img, None, keep_all=True)
+    assert [c.score for c in plain.candidates] == [c.score for c in ref_plain.candidates]
