@@ -134,10 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         w, b = fit_logistic(x, y, args.l2)
         prob = 1.0 / (1.0 + np.exp(-np.clip(x @ w + b, -60, 60)))
         t_star, f1 = best_f1(prob, y, n_gt)
-        # the detector's own threshold: the model's, or its proposal ranker's where it has one
-        from polenet.runtime.ranker import Ranker
-        thr = float(Ranker.from_metadata(src.metadata["ranker"]).threshold if "ranker" in src.metadata
-                    else src.metadata.get("decision_threshold", 0.5))
+        from polenet import Detector
+        thr = Detector(src, fusion=None).threshold  # the model's, or its proposal ranker's where it has one
         b += _logit(thr) - _logit(t_star)  # the fitted best-F1 threshold falls on the model's own
         keep = seg >= thr
         tp0, fp0 = float(y[keep].sum()), float((y[keep] == 0).sum())

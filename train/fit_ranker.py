@@ -48,7 +48,7 @@ def _relative(path, root) -> str:
         return Path(path).name
 
 
-def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:  # noqa: C901
+def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
     """Per labelled image: proposal ``boxes``, ``features``, best ``iou`` with a labelled pole, the
     labelled ``gt`` boxes (all at the model's working size) and the photo's ``group`` name."""
     from polenet import Detector
@@ -64,7 +64,8 @@ def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:  # n
         ds = load_dataset(path)
         for item in ds:
             img = read_image(item.path)
-            outs, s = det.perceive([img], white_level(img))
+            wl = white_level(img)
+            outs, s = det.perceive([img], wl)
             o = outs[0]
             p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], ranker,
                                det.score_features, det.top_k, det.min_area)
@@ -73,7 +74,7 @@ def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:  # n
             it = {"boxes": p.boxes, "features": p.features, "iou": iou, "gt": gt,
                   "group": re.split(r"\.rf\.", _relative(item.path, ds.root))[0]}
             if ranker.patch_size:
-                it["patches"] = patches(o["image"], white_level(img), o["pole_prob"], p, ranker.patch_size,
+                it["patches"] = patches(o["image"], wl, o["pole_prob"], p, ranker.patch_size,
                                         ranker.patch_context)
             items.append(it)
         log.info("%s: %d images so far", path, len(items))
@@ -103,22 +104,40 @@ def average_precision(items: list[dict], key: str, nms_iou: float) -> tuple[floa
     return M.average_precision_coco(scores, tps, n_gt), float(f1[i]), float(s[order][i]) if len(s) else 0.5
 
 
+def _targets(items: list[dict]) -> tuple[np.ndarray, np.ndarray, float]:
+    """The proposals' features ``(N, R)`` float64, their labels (box IoU >= 0.5) and the positive class
+    weight (the square root of the class ratio); an ``InputError`` unless both kinds are there."""
+    x = np.concatenate([it["features"] for it in items]).astype(np.float64)
+    y = np.concatenate([(it["iou"] >= 0.5).astype(np.float32) for it in items])
+    if not y.any() or y.all():
+        raise InputError(None, f"the ranker needs proposals of both kinds: {int(y.sum())} of {len(y)} are poles")
+    return x, y, float(np.sqrt((1 - y).sum() / y.sum()))
+
+
+def _best_nms(held: list[dict], what: str, best: tuple | None, *extra) -> tuple:
+    """Score ``held``'s ``rank`` at every NMS IoU of :data:`NMS_IOUS`; ``best`` (AP50, F1, threshold, NMS
+    IoU, *extra) updated where one beats it."""
+    for n_iou in NMS_IOUS:
+        a, f1, thr = average_precision(held, "rank", n_iou)
+        log.info("%s, NMS %.1f: held-out AP50 %.3f, best F1 %.3f at %.3f", what, n_iou, a, f1, thr)
+        if best is None or a > best[0]:
+            best = (a, f1, thr, n_iou, *extra)
+    return best
+
+
 def fit(items: list[dict], hidden: int, seed: int = 0) -> tuple[dict, dict]:
     """Fit the MLP on ``items``' proposals; returns the normalisation (``mean``, ``std``) and a state per
     epoch of :data:`EPOCHS`."""
     import torch
 
     torch.manual_seed(seed)
-    x = np.concatenate([it["features"] for it in items]).astype(np.float64)
-    y = np.concatenate([(it["iou"] >= 0.5).astype(np.float32) for it in items])
-    if not y.any() or y.all():
-        raise InputError(None, f"the ranker needs proposals of both kinds: {int(y.sum())} of {len(y)} are poles")
+    x, y, pw = _targets(items)
     mu, sd = x.mean(0), x.std(0) + 1e-6
     xt = torch.tensor((x - mu) / sd, dtype=torch.float32)
     yt = torch.tensor(y)
     net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, 1))
     opt = torch.optim.Adam(net.parameters(), lr=0.01, weight_decay=1e-4)
-    pos_weight = torch.tensor(float(np.sqrt((1 - y).sum() / y.sum())))
+    pos_weight = torch.tensor(pw)
     states = {}
     for ep in range(1, max(EPOCHS) + 1):
         perm = torch.randperm(len(xt))
@@ -181,16 +200,13 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0) -> tuple[obj
     import torch
 
     torch.manual_seed(seed)
-    x = np.concatenate([it["features"] for it in items]).astype(np.float64)
-    y = np.concatenate([(it["iou"] >= 0.5).astype(np.float32) for it in items])
-    if not y.any() or y.all():
-        raise InputError(None, f"the ranker needs proposals of both kinds: {int(y.sum())} of {len(y)} are poles")
+    x, y, pw = _targets(items)
     net = patch_ranker(x.shape[1], x.mean(0), x.std(0) + 1e-6)
     f = torch.tensor(x, dtype=torch.float32)
     p = torch.from_numpy(np.concatenate([it["patches"] for it in items]))
     yt = torch.from_numpy(y)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3, weight_decay=1e-4)
-    pos_weight = torch.tensor(float(np.sqrt((1 - y).sum() / y.sum())))
+    pos_weight = torch.tensor(pw)
     best = None
     for ep in range(1, max(PATCH_EPOCHS) + 1):
         net.train()
@@ -212,12 +228,11 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0) -> tuple[obj
             for it in held:
                 it["rank"] = (net(torch.tensor(it["features"]), torch.from_numpy(it["patches"])).numpy()
                               .astype(np.float64) if len(it["features"]) else np.zeros(0))
-        for n_iou in NMS_IOUS:
-            a, f1, thr = average_precision(held, "rank", n_iou)
-            log.info("patch ranker, epochs %d, NMS %.1f: held-out AP50 %.3f, best F1 %.3f at %.3f", ep, n_iou, a, f1, thr)
-            if best is None or a > best[0]:
-                best = (a, f1, thr, ep, n_iou, copy.deepcopy(net.state_dict()))
-    a, f1, thr, ep, n_iou, state = best
+        before = best
+        best = _best_nms(held, f"patch ranker, epochs {ep}", best, ep)
+        if best is not before:  # this epoch's state won
+            state = copy.deepcopy(net.state_dict())
+    a, f1, thr, n_iou, ep = best
     net.load_state_dict(state)
     return net.eval(), ep, n_iou, a, f1, thr
 
@@ -386,12 +401,8 @@ def main(argv: list[str] | None = None) -> int:
         for ep, st in states.items():
             for it in held:
                 it["rank"] = mlp_numpy(norm, st, it["features"].astype(np.float64)) if len(it["features"]) else np.zeros(0)
-            for n_iou in NMS_IOUS:
-                a, f1, thr = average_precision(held, "rank", n_iou)
-                log.info("epochs %d, NMS %.1f: held-out AP50 %.3f, best F1 %.3f at %.3f", ep, n_iou, a, f1, thr)
-                if best is None or a > best[0]:
-                    best = (a, f1, thr, ep, n_iou)
-        a, f1, thr, ep, n_iou = best
+            best = _best_nms(held, f"epochs {ep}", best, ep)
+        a, f1, thr, n_iou, ep = best
         ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names())
         info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"hidden": args.hidden}
         add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info)

@@ -69,6 +69,18 @@ def _upsample_labels(labels: np.ndarray, stats: np.ndarray, size: tuple[int, int
     return big, out
 
 
+def _stored(model: OnnxModel, key: str, parse):
+    """A runtime part the model's metadata ``key`` stores, read by ``parse``; ``None`` where there is none.
+    Unreadable metadata is an ``InputError`` naming the file."""
+    value = model.metadata.get(key)
+    if value is None:
+        return None
+    try:
+        return parse(value)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(model.path, f"unreadable {key} metadata: {exc}") from None
+
+
 PARTNER_FRACTION = 0.6   # right partners down to this fraction of the threshold (see Detector)
 
 
@@ -120,12 +132,8 @@ class Detector:
         self.spec = spec if spec is not None else load_spec(None)
         meta = model.metadata
         if isinstance(ranker, str) and ranker == "model":
-            ranker = meta.get("ranker")
+            ranker = _stored(model, "ranker", Ranker.from_metadata)
             if ranker is not None:
-                try:
-                    ranker = Ranker.from_metadata(ranker)
-                except (ValueError, KeyError, TypeError) as exc:
-                    raise InputError(model.path, f"unreadable ranker metadata: {exc}") from None
                 if not {"ranker_scores", "pole_prob"} <= set(model.output_names()):
                     raise InputError(model.path, "metadata names a ranker but the graph has no ranker_scores "
                                                  "or pole_prob output")
@@ -149,22 +157,12 @@ class Detector:
             partner_threshold if partner_threshold is not None else PARTNER_FRACTION * self.threshold))
         if isinstance(fusion, str) and fusion == "model":
             # a verification threshold of one's own is the other stereo decision: the stored score is off
-            fusion = meta.get("stereo_fusion") if verify_threshold is None else None
-            if fusion is not None:
-                try:
-                    fusion = StereoFusion.from_metadata(fusion)
-                except (ValueError, KeyError, TypeError) as exc:
-                    raise InputError(model.path, f"unreadable stereo_fusion metadata: {exc}") from None
+            fusion = _stored(model, "stereo_fusion", StereoFusion.from_metadata) if verify_threshold is None else None
         if fusion is not None and not isinstance(fusion, StereoFusion):
             raise ValueError(f"fusion must be 'model', None or a StereoFusion, got {fusion!r}")
         self.fusion = fusion
         if isinstance(exposure, str) and exposure == "model":
-            exposure = meta.get("exposure")
-            if exposure is not None:
-                try:
-                    exposure = Exposure.from_metadata(exposure)
-                except (ValueError, TypeError) as exc:
-                    raise InputError(model.path, f"unreadable exposure metadata: {exc}") from None
+            exposure = _stored(model, "exposure", Exposure.from_metadata)
         if exposure is not None and not isinstance(exposure, Exposure):
             raise ValueError(f"exposure must be 'model', None or an Exposure, got {exposure!r}")
         self.exposure = exposure
