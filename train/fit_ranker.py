@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from polenet.errors import InputError
-from polenet.runtime.ranker import Ranker, feature_names, make_proposals, nms, patches
+from polenet.runtime.ranker import Ranker, box_deltas, feature_names, make_proposals, nms, patches, refine_boxes
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +49,9 @@ def _relative(path, root) -> str:
 
 
 def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
-    """Per labelled image: proposal ``boxes``, ``features``, best ``iou`` with a labelled pole, the
-    labelled ``gt`` boxes (all at the model's working size) and the photo's ``group`` name."""
+    """Per labelled image: proposal ``boxes``, ``features``, best ``iou`` with a labelled pole and that
+    pole's box ``gt_box``, the labelled ``gt`` boxes (all at the model's working size), the working
+    ``size`` (w, h) and the photo's ``group`` name."""
     from polenet import Detector
     from polenet.data.dataset import load_dataset
     from polenet.evaluate.matching import box_iou_matrix
@@ -70,8 +71,13 @@ def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
             p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], ranker,
                                det.score_features, det.top_k, det.min_area)
             gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4) * s
-            iou = box_iou_matrix(p.boxes, gt).max(1) if len(p.boxes) and len(gt) else np.zeros(len(p.boxes))
-            it = {"boxes": p.boxes, "features": p.features, "iou": iou, "gt": gt,
+            if len(p.boxes) and len(gt):
+                m = box_iou_matrix(p.boxes, gt)
+                iou, gt_box = m.max(1), gt[m.argmax(1)]
+            else:
+                iou, gt_box = np.zeros(len(p.boxes)), np.zeros((len(p.boxes), 4))
+            h, w = o["labels"].shape
+            it = {"boxes": p.boxes, "features": p.features, "iou": iou, "gt": gt, "gt_box": gt_box, "size": (w, h),
                   "group": re.split(r"\.rf\.", _relative(item.path, ds.root))[0]}
             if ranker.patch_size:
                 it["patches"] = patches(o["image"], wl, o["pole_prob"], p, ranker.patch_size,
@@ -83,17 +89,18 @@ def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
     return items
 
 
-def average_precision(items: list[dict], key: str, nms_iou: float) -> tuple[float, float, float]:
-    """AP50 (COCO interpolation, the evaluation's greedy matching) after suppression, and the best F1
-    with its threshold."""
+def average_precision(items: list[dict], key: str, nms_iou: float, boxes: str = "boxes") -> tuple[float, float, float]:
+    """AP50 (COCO interpolation, the evaluation's greedy matching) of the scores ``key`` and the boxes
+    ``boxes`` after suppression, and the best F1 with its threshold."""
     from polenet.evaluate import metrics as M
     from polenet.evaluate.matching import match_detections
 
     scores, tps, n_gt = [], [], 0
     for it in items:
         n_gt += len(it["gt"])
-        keep = nms(it["boxes"], it[key], nms_iou)
-        m = match_detections(it[key][keep], it["boxes"][keep].reshape(-1, 4), it["gt"])
+        b = it.get(boxes, it["boxes"])
+        keep = nms(b, it[key], nms_iou)
+        m = match_detections(it[key][keep], b[keep].reshape(-1, 4), it["gt"])
         scores += list(it[key][keep])
         tps += list(m.pred_to_gt >= 0)
     s, t = np.array(scores), np.array(tps, bool)
@@ -118,7 +125,7 @@ def _best_nms(held: list[dict], what: str, best: tuple | None, *extra) -> tuple:
     """Score ``held``'s ``rank`` at every NMS IoU of :data:`NMS_IOUS`; ``best`` (AP50, F1, threshold, NMS
     IoU, *extra) updated where one beats it."""
     for n_iou in NMS_IOUS:
-        a, f1, thr = average_precision(held, "rank", n_iou)
+        a, f1, thr = average_precision(held, "rank", n_iou, "rank_boxes")
         log.info("%s, NMS %.1f: held-out AP50 %.3f, best F1 %.3f at %.3f", what, n_iou, a, f1, thr)
         if best is None or a > best[0]:
             best = (a, f1, thr, n_iou, *extra)
@@ -162,10 +169,12 @@ def mlp_numpy(norm: dict, state: dict, x: np.ndarray) -> np.ndarray:
 PATCH_EPOCHS = (2, 4, 6, 8, 10)
 
 
-def patch_ranker(n_features: int, mean: np.ndarray, std: np.ndarray):
+def patch_ranker(n_features: int, mean: np.ndarray, std: np.ndarray, regress: bool = False):
     """The convolutional ranker: four 3x3 conv / batch norm / ReLU / 2x2 max-pool blocks (16, 32, 48, 64
     channels) over the 5-channel patch, averaged, joined to the normalised features, then 32 tanh units and
-    a sigmoid. ``forward(features (N, R) float32, patches (N, 5, S, S) uint8) -> (N,)``."""
+    a sigmoid. ``forward(features (N, R) float32, patches (N, 5, S, S) uint8) -> (N,)``; with ``regress``
+    also four linear outputs from the same 32 units, the box deltas of
+    :func:`polenet.runtime.ranker.box_deltas`: ``-> ((N,), (N, 4))``."""
     import torch
 
     class PatchRanker(torch.nn.Module):
@@ -179,32 +188,74 @@ def patch_ranker(n_features: int, mean: np.ndarray, std: np.ndarray):
                            torch.nn.MaxPool2d(2)]
             self.cnn = torch.nn.Sequential(*layers)
             self.head = torch.nn.Sequential(torch.nn.Linear(64 + n_features, 32), torch.nn.Tanh(),
-                                            torch.nn.Linear(32, 1))
+                                            torch.nn.Linear(32, 5 if regress else 1))
+            self.regress = regress
+            if regress:
+                with torch.no_grad():  # start from the proposal's own box
+                    self.head[2].weight[1:].zero_()
+                    self.head[2].bias[1:].zero_()
+
+        def outputs(self, features, patches):
+            z = self.cnn(patches.to(torch.float32) / 255.0).mean((2, 3))
+            return self.head(torch.cat([z, (features - self.mean) / self.std], 1))
 
         def logits(self, features, patches):
-            z = self.cnn(patches.to(torch.float32) / 255.0).mean((2, 3))
-            return self.head(torch.cat([z, (features - self.mean) / self.std], 1))[:, 0]
+            return self.outputs(features, patches)[:, 0]
 
         def forward(self, features, patches):
-            return torch.sigmoid(self.logits(features, patches))
+            o = self.outputs(features, patches)
+            return (torch.sigmoid(o[:, 0]), o[:, 1:]) if self.regress else torch.sigmoid(o[:, 0])
 
     return PatchRanker()
 
 
-def fit_patches(items: list[dict], held: list[dict], seed: int = 0) -> tuple[object, int, float, float, float]:
+#: proposals whose box IoU with a labelled pole is at least this learn to move their box onto it
+REGRESS_IOU = 0.3
+
+
+def _box_iou_t(a, b):
+    """Row-wise box IoU of two ``(N, 4)`` tensors."""
+    import torch
+
+    iw = (torch.minimum(a[:, 2], b[:, 2]) - torch.maximum(a[:, 0], b[:, 0])).clamp(min=0)
+    ih = (torch.minimum(a[:, 3], b[:, 3]) - torch.maximum(a[:, 1], b[:, 1])).clamp(min=0)
+    inter = iw * ih
+    union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+    return inter / union.clamp(min=1e-9)
+
+
+def _mirror(d):
+    """Box deltas of a horizontally mirrored patch (an involution): x0 <- -x1, x1 <- -x0."""
+    import torch
+
+    return torch.stack([-d[:, 2], d[:, 1], -d[:, 0], d[:, 3]], 1)
+
+
+def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: bool = False
+                ) -> tuple[object, int, float, float, float]:
     """Fit the convolutional ranker on ``items`` (mirror augmentation, Adam, batch 128); after every
     epoch of :data:`PATCH_EPOCHS` score ``held`` and keep the best state by its AP50 over
-    :data:`NMS_IOUS`. Returns the net (at that state), its epochs, NMS IoU, AP50 and best-F1 threshold."""
+    :data:`NMS_IOUS`. Returns the net (at that state), its epochs, NMS IoU, AP50 and best-F1 threshold.
+
+    With ``regress`` the net also moves each box: a smooth-L1 loss on the deltas to the best labelled
+    pole's box (proposals at IoU >= :data:`REGRESS_IOU`), and the score's target is whether the *moved*
+    box (the deltas as they are, no gradient) is at IoU >= 0.5 -- the score says whether the box the
+    detector reports is right. Held-out scoring and suppression use the moved boxes."""
     import copy
 
     import torch
 
     torch.manual_seed(seed)
     x, y, pw = _targets(items)
-    net = patch_ranker(x.shape[1], x.mean(0), x.std(0) + 1e-6)
+    net = patch_ranker(x.shape[1], x.mean(0), x.std(0) + 1e-6, regress)
     f = torch.tensor(x, dtype=torch.float32)
     p = torch.from_numpy(np.concatenate([it["patches"] for it in items]))
     yt = torch.from_numpy(y)
+    if regress:
+        boxes = torch.tensor(np.concatenate([it["boxes"] for it in items]), dtype=torch.float32)
+        gts = torch.tensor(np.concatenate([it["gt_box"] for it in items]), dtype=torch.float32)
+        dt = torch.tensor(box_deltas(boxes.numpy(), gts.numpy()), dtype=torch.float32)
+        near = torch.from_numpy(np.concatenate([it["iou"] for it in items]) >= REGRESS_IOU)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3, weight_decay=1e-4)
     pos_weight = torch.tensor(pw)
     best = None
@@ -216,8 +267,20 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0) -> tuple[obj
             pb = p[idx]
             flip = torch.rand(len(idx)) < 0.5
             pb = torch.where(flip[:, None, None, None], pb.flip(3), pb)
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(net.logits(f[idx], pb), yt[idx],
-                                                                        pos_weight=pos_weight)
+            out = net.outputs(f[idx], pb)
+            target = yt[idx]
+            loss = 0.0
+            if regress:
+                d = torch.where(flip[:, None], _mirror(out[:, 1:]), out[:, 1:])  # back to the image's frame
+                b = boxes[idx]
+                wh = (b[:, 2:] - b[:, :2]).clamp(min=1.0).repeat(1, 2)
+                moved = b + d.detach().clamp(-3, 3) * wh
+                target = (_box_iou_t(moved, gts[idx]) >= 0.5).to(torch.float32)
+                nr = near[idx]
+                if nr.any():
+                    loss = torch.nn.functional.smooth_l1_loss(d[nr], dt[idx][nr], beta=0.1)
+            loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(out[:, 0], target,
+                                                                               pos_weight=pos_weight)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -226,8 +289,15 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0) -> tuple[obj
         net.eval()
         with torch.no_grad():
             for it in held:
-                it["rank"] = (net(torch.tensor(it["features"]), torch.from_numpy(it["patches"])).numpy()
-                              .astype(np.float64) if len(it["features"]) else np.zeros(0))
+                if not len(it["features"]):
+                    it["rank"], it["rank_boxes"] = np.zeros(0), it["boxes"]
+                    continue
+                o = net(torch.tensor(it["features"]), torch.from_numpy(it["patches"]))
+                if regress:
+                    it["rank"] = o[0].numpy().astype(np.float64)
+                    it["rank_boxes"] = refine_boxes(it["boxes"], o[1].numpy(), it["size"])
+                else:
+                    it["rank"], it["rank_boxes"] = o.numpy().astype(np.float64), it["boxes"]
         before = best
         best = _best_nms(held, f"patch ranker, epochs {ep}", best, ep)
         if best is not before:  # this epoch's state won
@@ -239,7 +309,8 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0) -> tuple[obj
 
 def patch_branch_proto(net, n_features: int, size: int):
     """The convolutional ranker as an ONNX model (inputs ``ranker_features``, ``ranker_patches``, output
-    ``ranker_scores``; the dynamo exporter, opset 18, the batch dynamic)."""
+    ``ranker_scores``, and ``ranker_boxes`` for a box-regressing one; the dynamo exporter, opset 18, the
+    batch dynamic)."""
     import torch
 
     from polenet.export.onnx_export import OPSET
@@ -249,13 +320,14 @@ def patch_branch_proto(net, n_features: int, size: int):
     with torch.no_grad():
         program = torch.export.export(net, example, dynamic_shapes={"features": {0: n}, "patches": {0: n}})
         proto = torch.onnx.export(program, dynamo=True, opset_version=OPSET,
-                                  input_names=["ranker_features", "ranker_patches"], output_names=["ranker_scores"],
+                                  input_names=["ranker_features", "ranker_patches"],
+                                  output_names=["ranker_scores"] + (["ranker_boxes"] if getattr(net, "regress", False) else []),
                                   report=False, verbose=False).model_proto
     return proto
 
 
 def _is_branch(name: str) -> bool:
-    return name.startswith("ranker/") or name in ("ranker_features", "ranker_patches", "ranker_scores")
+    return name.startswith("ranker/") or name in ("ranker_features", "ranker_patches", "ranker_scores", "ranker_boxes")
 
 
 def strip_branch(graph) -> None:
@@ -274,7 +346,7 @@ def _graft(model, sub, ranker: Ranker) -> None:
     import onnx
     from onnx import numpy_helper
 
-    io = ("ranker_features", "ranker_patches", "ranker_scores")
+    io = ("ranker_features", "ranker_patches", "ranker_scores", "ranker_boxes")
     sub = onnx.compose.add_prefix(sub, "ranker/")
     back = {f"ranker/{n}": n for n in io}
     for node in sub.graph.node:
@@ -366,11 +438,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="a convolutional ranker on S x S image patches of the proposals (and their features) "
                          "instead of the MLP on features alone (0: the MLP)")
     ap.add_argument("--patch-context", type=float, default=0.15, help="patch margin around each box, of its size")
+    ap.add_argument("--regress", action="store_true",
+                    help="the convolutional ranker also moves each proposal's box onto the pole's (needs --patches)")
     args = ap.parse_args(argv)
     try:
         cuts = tuple(float(t) for t in args.cuts.split(",") if t.strip())
         prob_cuts = tuple(float(t) for t in args.prob_cuts.split(",") if t.strip())
-        probe = Ranker(cuts, prob_cuts, 0.5, 0.5, feature_names(), args.patches, args.patch_context)
+        probe = Ranker(cuts, prob_cuts, 0.5, 0.5, feature_names(), args.patches, args.patch_context, args.regress)
     except ValueError as exc:
         ap.error(f"--cuts / --prob-cuts / --patches: {exc}")
     if args.hidden < 1:
@@ -389,10 +463,11 @@ def main(argv: list[str] | None = None) -> int:
             it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
         base = average_precision(held, "own", 0.5)
         if args.patches:
-            net, ep, n_iou, a, f1, thr = fit_patches(fit_items, held, args.seed)
+            net, ep, n_iou, a, f1, thr = fit_patches(fit_items, held, args.seed, args.regress)
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
-                            args.patches, args.patch_context)
-            info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"patches": args.patches}
+                            args.patches, args.patch_context, args.regress)
+            info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"patches": args.patches,
+                                                                                 "regress": args.regress}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches))
             return _report(args, info, base, a, ranker, n_iou)
@@ -400,6 +475,7 @@ def main(argv: list[str] | None = None) -> int:
         best = None
         for ep, st in states.items():
             for it in held:
+                it["rank_boxes"] = it["boxes"]
                 it["rank"] = mlp_numpy(norm, st, it["features"].astype(np.float64)) if len(it["features"]) else np.zeros(0)
             best = _best_nms(held, f"epochs {ep}", best, ep)
         a, f1, thr, n_iou, ep = best

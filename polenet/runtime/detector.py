@@ -41,11 +41,20 @@ class _Segments:
     labels: np.ndarray   # (H, W) int32, 0 background, 1..n
     stats: np.ndarray    # (n, 5) OpenCV [x, y, w, h, area]
     scores: np.ndarray   # (n,) float32
+    #: (n, 4) x0 y0 x1 y1: a box-regressing ranker's box of each pole (else the segment's own box)
+    boxes: np.ndarray | None = None
 
     def mask(self, i: int) -> np.ndarray:
         return self.labels == (i + 1)
 
     def bbox(self, i: int) -> list[int]:
+        if self.boxes is not None:
+            return [int(v) for v in self.boxes[i]]
+        x, y, w, h = (int(v) for v in self.stats[i, :4])
+        return [x, y, x + w, y + h]
+
+    def segment_bbox(self, i: int) -> list[int]:
+        """The segment's own box (its mask's extent), whatever :meth:`bbox` reports."""
         x, y, w, h = (int(v) for v in self.stats[i, :4])
         return [x, y, x + w, y + h]
 
@@ -233,14 +242,19 @@ class Detector:
         outs, scale = self.perceive(images, wl)
         result = []
         for o in outs:
-            labels, stats = o["labels"], o["stats"]
+            labels, stats, boxes = o["labels"], o["stats"], None
             if self.ranker is not None:
-                labels, stats, o["scores"] = rank(self.model, self.ranker, labels, stats, o["scores"],
-                                                  o["segment_mask"], o["pole_prob"], self.score_features,
-                                                  self.top_k, self.min_area, o["image"], wl)
+                labels, stats, o["scores"], boxes = rank(self.model, self.ranker, labels, stats, o["scores"],
+                                                         o["segment_mask"], o["pole_prob"], self.score_features,
+                                                         self.top_k, self.min_area, o["image"], wl)
             if scale != 1.0:
+                sh, sw = labels.shape
                 labels, stats = _upsample_labels(labels, stats, (w, h))
-            result.append(_Segments(labels, stats, np.asarray(o["scores"], np.float64)))
+                if boxes is not None:
+                    boxes = np.round(boxes * np.array([w / sw, h / sh] * 2)).astype(np.int64)
+                    boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, w)
+                    boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, h)
+            result.append(_Segments(labels, stats, np.asarray(o["scores"], np.float64), boxes))
         return result
 
     def detect(self, left: np.ndarray, right: np.ndarray | None = None, rig: StereoRig | None = None,
@@ -346,6 +360,8 @@ class Detector:
                 mask=seg_l.mask(i),
                 right_mask=None if rd is None else seg_r.mask(right_idx[j]),
             )
+            if seg_l.boxes is not None:  # the bbox is the ranker's box of the pole: the mask's own beside it
+                det.extra["segment_bbox"] = seg_l.segment_bbox(i)
             if m is not None and m.measured:
                 det.position, det.position_cov, det.axis = m.position, m.position_cov, m.axis
                 if m.axis_cov is not None:

@@ -26,7 +26,10 @@ import numpy as np
 from polenet.runtime.features import FEATURE_NAMES, PIXEL_SCORE, label_top_k, segment_features
 
 __all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
-           "ranker_scores", "rank"]
+           "ranker_scores", "rank", "refine_boxes", "box_deltas"]
+
+#: a regressed box edge moves by at most this many of the proposal's width / height
+MAX_DELTA = 3.0
 
 #: the features the ranker adds to the model's own (in this order, after them)
 BOX_FEATURES = ("log_height", "log_width", "log_aspect", "fill", "top", "bottom", "centre_x",
@@ -46,6 +49,9 @@ class Ranker:
     #: pixels (0: the MLP on features alone) and the context around each box
     patch_size: int = 0
     patch_context: float = 0.15
+    #: the branch also regresses each proposal's box (output ``ranker_boxes``, :func:`refine_boxes`): the
+    #: reported box is the ranker's estimate of the pole's, which may reach beyond its visible segment
+    regress: bool = False
 
     def __post_init__(self):
         if not (self.patch_size == 0 or 16 <= self.patch_size <= 256) or not 0.0 <= self.patch_context <= 1.0:
@@ -56,6 +62,8 @@ class Ranker:
                 raise ValueError(f"ranker cuts must be in [0, 1), got {t}")
         if not 0.0 < self.nms_iou <= 1.0:
             raise ValueError(f"ranker nms_iou must be in (0, 1], got {self.nms_iou}")
+        if self.regress and not self.patch_size:
+            raise ValueError("a box-regressing ranker is a convolutional one (patch_size > 0)")
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"ranker threshold must be in (0, 1), got {self.threshold}")
         if tuple(self.features) != feature_names():
@@ -66,12 +74,15 @@ class Ranker:
         d = json.loads(value) if isinstance(value, str) else dict(value)
         return cls(tuple(float(t) for t in d["cuts"]), tuple(float(t) for t in d["prob_cuts"]),
                    float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]), int(d.get("patch_size", 0)),
-                   float(d.get("patch_context", 0.15)))
+                   float(d.get("patch_context", 0.15)), bool(d.get("regress", False)))
 
     def to_json(self) -> str:
-        return json.dumps({"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
-                           "threshold": self.threshold, "features": list(self.features),
-                           "patch_size": self.patch_size, "patch_context": self.patch_context})
+        d = {"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
+             "threshold": self.threshold, "features": list(self.features),
+             "patch_size": self.patch_size, "patch_context": self.patch_context}
+        if self.regress:  # (older files and runtimes: no key)
+            d["regress"] = True
+        return json.dumps(d)
 
 
 def feature_names() -> tuple[str, ...]:
@@ -159,11 +170,12 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
     return np.array(keep, np.int64)
 
 
-def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int
-          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int, which: bool = False
+          ) -> tuple[np.ndarray, ...]:
     """The kept proposals as one label image: ``labels`` (1..n by decreasing score), OpenCV ``stats``
-    ``(n, 5)`` and ``scores`` ``(n,)``. Painted lowest score first, so a proposal owns the pixels it
-    shares with a lower-scored one; a proposal left with fewer than ``min_area`` pixels is dropped."""
+    ``(n, 5)`` and ``scores`` ``(n,)`` (and, with ``which``, the proposal index of each label). Painted
+    lowest score first, so a proposal owns the pixels it shares with a lower-scored one; a proposal left
+    with fewer than ``min_area`` pixels is dropped."""
     h, w = props.label_images[0].shape
     out = np.zeros((h, w), np.int32)
     keep = np.asarray(keep, np.int64)
@@ -173,7 +185,7 @@ def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int
         x0, y0, x1, y1 = (int(v) for v in props.boxes[j])
         lab = props.label_images[props.source[j]][y0:y1, x0:x1]
         out[y0:y1, x0:x1][lab == props.label[j]] = rank + 1
-    stats, kept, lut = [], [], np.zeros(len(order) + 1, np.int32)
+    stats, kept, index, lut = [], [], [], np.zeros(len(order) + 1, np.int32)
     for rank, j in enumerate(order):
         x0, y0, x1, y1 = (int(v) for v in props.boxes[j])
         crop = (out[y0:y1, x0:x1] == rank + 1).astype(np.uint8)
@@ -183,39 +195,78 @@ def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int
         bx, by, bw, bh = cv2.boundingRect(crop)
         stats.append((bx + x0, by + y0, bw, bh, area))
         kept.append(scores[j])
+        index.append(j)
         lut[rank + 1] = len(kept)
-    return lut[out], np.array(stats, np.int64).reshape(-1, 5), np.array(kept, np.float64)
+    res = lut[out], np.array(stats, np.int64).reshape(-1, 5), np.array(kept, np.float64)
+    return res + (np.array(index, np.int64),) if which else res
 
 
-def ranker_scores(model, features: np.ndarray, patches: np.ndarray | None = None) -> np.ndarray:
+def ranker_scores(model, features: np.ndarray, patches: np.ndarray | None = None, boxes: bool = False):
     """The file's ranker branch on proposal features ``(n, R)`` float32 (and, for a convolutional
-    ranker, their :func:`patches` ``(n, 5, S, S)`` uint8) -> ``(n,)`` scores."""
+    ranker, their :func:`patches` ``(n, 5, S, S)`` uint8) -> ``(n,)`` scores; with ``boxes`` (a
+    box-regressing ranker) also its ``(n, 4)`` box deltas (:func:`refine_boxes`)."""
     session = getattr(model, "session", model)
     feats = np.ascontiguousarray(features, np.float32)
     if not len(feats):
-        return np.zeros(0, np.float64)
+        return (np.zeros(0, np.float64), np.zeros((0, 4), np.float64)) if boxes else np.zeros(0, np.float64)
     width = next(i.shape[1] for i in session.get_inputs() if i.name == "features")
     feeds = {"image": np.zeros((1, 8, 8, 3), np.float32), "white_level": np.array([255.0], np.float32),
              "features": np.zeros((0, int(width)), np.float32), "ranker_features": feats}
     if patches is not None:
         feeds["ranker_patches"] = np.ascontiguousarray(patches, np.uint8)
-    return session.run(["ranker_scores"], feeds)[0].astype(np.float64)
+    out = session.run(["ranker_scores", "ranker_boxes"] if boxes else ["ranker_scores"], feeds)
+    if boxes:
+        return out[0].astype(np.float64), out[1].astype(np.float64).reshape(-1, 4)
+    return out[0].astype(np.float64)
+
+
+def box_deltas(boxes: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """The deltas that take ``boxes`` ``(n, 4)`` x0 y0 x1 y1 to ``targets``: each edge's move, over the
+    box's width (x) or height (y), clipped to +-:data:`MAX_DELTA` (the inverse of :func:`refine_boxes`)."""
+    b, t = np.asarray(boxes, np.float64).reshape(-1, 4), np.asarray(targets, np.float64).reshape(-1, 4)
+    size = np.maximum(np.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]] * 2, 1), 1.0)
+    return np.clip((t - b) / size, -MAX_DELTA, MAX_DELTA)
+
+
+def refine_boxes(boxes: np.ndarray, deltas: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Boxes ``(n, 4)`` moved by the ranker's ``deltas`` (:func:`box_deltas`), rounded to whole pixels
+    and kept inside the image of ``size`` = ``(w, h)``, at least one pixel wide and tall."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    d = np.clip(np.asarray(deltas, np.float64).reshape(-1, 4), -MAX_DELTA, MAX_DELTA)
+    wh = np.maximum(np.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]] * 2, 1), 1.0)
+    r = np.round(b + d * wh)
+    w, h = size
+    r[:, [0, 2]] = np.clip(r[:, [0, 2]], 0, w)
+    r[:, [1, 3]] = np.clip(r[:, [1, 3]], 0, h)
+    r[:, 0] = np.minimum(r[:, 0], w - 1)
+    r[:, 1] = np.minimum(r[:, 1], h - 1)
+    r[:, 2] = np.maximum(r[:, 2], r[:, 0] + 1)
+    r[:, 3] = np.maximum(r[:, 3], r[:, 1] + 1)
+    return r
 
 
 def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: np.ndarray,
          segment_mask: np.ndarray, pole_prob: np.ndarray, score_fn: Callable[[np.ndarray], np.ndarray],
          top_k: int, min_area: int, image: np.ndarray | None = None, white_level: float = 255.0
-         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One image's segments replaced by its ranked, suppressed and painted proposals (module doc).
-    ``image`` (at the labels' size) and its ``white_level`` are needed by a convolutional ranker."""
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """One image's segments replaced by its ranked, suppressed and painted proposals (module doc):
+    ``labels``, ``stats``, ``scores`` and, for a box-regressing ranker, each segment's refined box
+    ``(n, 4)`` (else ``None``; suppression then runs on the refined boxes). ``image`` (at the labels'
+    size) and its ``white_level`` are needed by a convolutional ranker."""
     props = make_proposals(labels, stats, scores, segment_mask, pole_prob, ranker, score_fn, top_k, min_area)
     pt = None
     if ranker.patch_size:
         if image is None:
             raise ValueError("this ranker scores image patches: pass the image")
         pt = patches(image, white_level, pole_prob, props, ranker.patch_size, ranker.patch_context)
-    s = ranker_scores(model, props.features, pt)
-    return paint(props, nms(props.boxes, s, ranker.nms_iou), s, min_area)
+    if not ranker.regress:
+        s = ranker_scores(model, props.features, pt)
+        return (*paint(props, nms(props.boxes, s, ranker.nms_iou), s, min_area), None)
+    s, d = ranker_scores(model, props.features, pt, boxes=True)
+    h, w = labels.shape
+    boxes = refine_boxes(props.boxes, d, (w, h))
+    labels, stats, scores, index = paint(props, nms(boxes, s, ranker.nms_iou), s, min_area, which=True)
+    return labels, stats, scores, boxes[index].astype(np.int64).reshape(-1, 4)
 
 
 def patches(image: np.ndarray, white_level: float, pole_prob: np.ndarray, props: Proposals, size: int = 48,

@@ -254,3 +254,62 @@ def test_a_patch_ranker_branch_equals_its_torch_network(ranked, tmp_path):
     plain = Detector.load(str(out), ranker=None).detect(img, None, keep_all=True)
     ref_plain = Detector.load("photos", ranker=None).detect(img, None, keep_all=True)
     assert [c.score for c in plain.candidates] == [c.score for c in ref_plain.candidates]
+
+
+def test_box_deltas_and_refine_boxes_are_inverse_and_stay_in_the_image():
+    from polenet.runtime.ranker import MAX_DELTA, box_deltas, refine_boxes
+
+    boxes = np.array([[10, 20, 30, 120], [0, 0, 5, 5]], float)
+    targets = np.array([[5, 10, 40, 150], [1, 1, 4, 4]], float)
+    d = box_deltas(boxes, targets)
+    np.testing.assert_allclose(d[0], [-0.25, -0.1, 0.5, 0.3])
+    np.testing.assert_array_equal(refine_boxes(boxes, d, (200, 200)), targets)
+    # clipped to the image, at least one pixel, deltas capped
+    r = refine_boxes(boxes, np.array([[-9, -9, 9, 9], [5, 5, -9, -9]]), (50, 60))
+    assert list(r[0]) == [0, 0, 50, 60] and r[1, 2] > r[1, 0] and r[1, 3] > r[1, 1]
+    assert np.abs(box_deltas(boxes, targets * 100)).max() == MAX_DELTA
+    with pytest.raises(ValueError, match="regress"):
+        _ranker(regress=True)  # a box-regressing ranker needs patches
+    r = _ranker(patch_size=32, regress=True)
+    assert Ranker.from_metadata(r.to_json()) == r and "regress" not in _ranker().to_json()
+
+
+def test_a_box_regressing_ranker_reports_its_boxes(ranked, tmp_path):
+    """The regressing branch in onnxruntime equals torch (scores and deltas); the detector reports the
+    moved box as the pole's bbox and the segment's own box as ``segment_bbox``."""
+    torch = pytest.importorskip("torch")
+    from polenet.runtime.ranker import ranker_scores, refine_boxes
+    from polenet.train.fit_ranker import add_branch, patch_branch_proto, patch_ranker
+
+    src, *_ = ranked
+    r = len(feature_names())
+    rng = np.random.default_rng(3)
+    torch.manual_seed(0)
+    net = patch_ranker(r, rng.normal(size=r), rng.uniform(0.5, 2, r), regress=True).eval()
+    with torch.no_grad():  # a fixed move: every box 10 % wider on the right, 20 % taller at the top
+        net.head[2].weight[1:].zero_()
+        net.head[2].bias[1:] = torch.tensor([0.0, -0.2, 0.1, 0.0])
+        net.head[2].bias[0] = 8.0  # and every proposal a pole
+    ranker = _ranker(patch_size=32, threshold=0.2, regress=True)
+    out = tmp_path / "regress.onnx"
+    add_branch(src, out, None, None, ranker, {}, sub=patch_branch_proto(net, r, 32))
+    model = OnnxModel.load(str(out))
+    x = rng.normal(size=(7, r)).astype(np.float32)
+    p = rng.integers(0, 256, (7, 5, 32, 32)).astype(np.uint8)
+    with torch.no_grad():
+        s_ref, d_ref = (t.numpy() for t in net(torch.from_numpy(x), torch.from_numpy(p)))
+    s, d = ranker_scores(model, x, p, boxes=True)
+    np.testing.assert_allclose(s, s_ref, atol=1e-5)
+    np.testing.assert_allclose(d, d_ref, atol=1e-5)
+    img = cv2.imread(str(write_demo_pair(tmp_path / "demo") / "left.png"))
+    res = Detector.load(str(out)).detect(img, None)
+    assert res.poles
+    h, w = img.shape[:2]
+    for pole in res.poles:
+        seg = pole.extra["segment_bbox"]
+        want = refine_boxes(np.array([seg], float), [[0.0, -0.2, 0.1, 0.0]], (w, h))[0]
+        # the moved box of the segment's proposal (whose mask may have lost pixels to a better one)
+        assert abs(pole.left.bbox[2] - pole.left.bbox[0]) >= (seg[2] - seg[0])
+        assert pole.left.bbox[1] <= seg[1] and pole.left.bbox[3] >= seg[3] - 1
+        assert pole.left.bbox[1] <= want[1] + 2
+    assert "segment_bbox" in res.poles[0].to_json()
