@@ -49,8 +49,8 @@ def parity_report(perception, path: str | os.PathLike, images: list[np.ndarray] 
     if layout is None:
         raise ValueError(f"{path}: graph format {fmt!r} is not one polenet export writes ({', '.join(MAPS.values())})")
     graph = InferenceGraph(perception, layout).eval()
-    # the network's outputs (a ranker branch, polenet.train.fit_ranker, is not the torch model's)
-    names = [o.name for o in sess.get_outputs() if o.name != "ranker_scores"]
+    # the network's outputs (a ranker branch's, polenet.train.fit_ranker, are not the torch model's)
+    names = [o.name for o in sess.get_outputs() if o.name not in ("ranker_scores", "ranker_boxes")]
     out = sess.run(names, {"image": batch, "white_level": wl, "features": features.astype(np.float32)})
     with torch.no_grad():
         ref = graph(torch.from_numpy(batch), torch.from_numpy(wl), torch.from_numpy(features))

@@ -59,7 +59,9 @@ def test_shipped_models_compute_only_what_the_runtime_reads(name):
 
     model = OnnxModel.load(name)
     prob = ["pole_prob"] if len(model.metadata["feature_names"]) == 11 else []
-    ranker = ["ranker_scores"] if "ranker" in model.metadata else []  # the photos model's second stage
+    # the photos model's second stage, with its box deltas where the ranker regresses boxes
+    stored = model.metadata.get("ranker") or {}
+    ranker = ["ranker_scores"] + (["ranker_boxes"] if stored.get("regress") else []) if stored else []
     assert model.format == "2" and model.output_names() == ["segment_mask", *prob, "scores", *ranker]
     onnx = pytest.importorskip("onnx")
     graph = onnx.load(str(model.path)).graph

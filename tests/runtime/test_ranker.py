@@ -313,3 +313,40 @@ def test_a_box_regressing_ranker_reports_its_boxes(ranked, tmp_path):
         assert pole.left.bbox[1] <= seg[1] and pole.left.bbox[3] >= seg[3] - 1
         assert pole.left.bbox[1] <= want[1] + 2
     assert "segment_bbox" in res.poles[0].to_json()
+
+
+def test_the_regressing_fit_learns_to_move_boxes_onto_their_poles():
+    """Proposals whose feature 3 is positive are poles cut short at the top (their labelled box is 3x as
+    tall: IoU 0.33, not a match as they are), some others whole poles, the rest overlap nothing. The fit
+    must learn to move the short boxes up, leave the whole ones (one move for all cannot match both),
+    and score both as poles: a held-out AP50 on the moved boxes that no uniform move reaches."""
+    torch = pytest.importorskip("torch")
+    from polenet.train.fit_ranker import fit_patches
+
+    rng = np.random.default_rng(0)
+
+    def item():
+        x = rng.normal(size=(48, len(feature_names()))).astype(np.float32)
+        cols, rows = np.meshgrid(np.arange(8), np.arange(6))
+        boxes = np.stack([cols.ravel() * 40 + 5, rows.ravel() * 100 + 60, cols.ravel() * 40 + 25,
+                          rows.ravel() * 100 + 100], 1).astype(float)
+        short, whole = x[:, 3] > 0, (x[:, 3] <= 0) & (x[:, 4] > 0)
+        gt_box = np.zeros_like(boxes)
+        gt_box[short | whole] = boxes[short | whole]
+        gt_box[short, 1] -= 2.0 * (boxes[short, 3] - boxes[short, 1])
+        iou = np.where(short, 1 / 3, np.where(whole, 1.0, 0.0))
+        return {"features": x, "iou": iou, "boxes": boxes, "gt_box": gt_box, "gt": gt_box[short | whole],
+                "size": (330, 700), "patches": rng.integers(0, 256, (48, 5, 16, 16)).astype(np.uint8)}
+
+    items, held = [item() for _ in range(100)], [item() for _ in range(6)]
+    net, ep, n_iou, ap, f1, thr = fit_patches(items, held, seed=0, regress=True)
+    # unmoved, the short poles (two thirds of the poles) never match; moved all alike, the whole ones
+    assert ap > 0.8 and f1 > 0.8
+    x = np.concatenate([it["features"] for it in held])
+    with torch.no_grad():
+        s, d = (t.numpy() for t in net(torch.from_numpy(x), torch.from_numpy(np.concatenate([it["patches"] for it in held]))))
+    short, whole = x[:, 3] > 0, (x[:, 3] <= 0) & (x[:, 4] > 0)
+    # the top edge moves (the truth: -2 box heights), or not (0): one move for all would give both the same
+    assert np.median(d[short, 1]) < -1.5 and np.abs(np.median(d[whole, 1])) < 0.6
+    assert np.median(d[short, 1]) - np.median(d[whole, 1]) < -1.2
+    assert np.abs(np.median(d[short | whole][:, [0, 2, 3]])) < 0.1  # the other edges stay

@@ -1,0 +1,64 @@
+"""Upper bound of a ranker model's boxes on labelled photos: how many labelled poles have *any* proposal
+box at IoU >= 0.5, with the proposals' own boxes and, for a box-regressing ranker, with the moved ones.
+
+No classifier can find a pole that no box covers; this says whether the proposals or the scoring is what
+limits the AP50 (docs/evaluation.md, sessions 16-17). Best IoU per labelled pole, in bins.
+
+    python benchmarks/ranker_box_bound.py ../shared/data/poles-real/valid --model photos
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from polenet import Detector
+from polenet.data.dataset import load_dataset
+from polenet.evaluate.matching import box_iou_matrix
+from polenet.imageio import read_image, white_level
+from polenet.runtime.ranker import make_proposals, patches, ranker_scores, refine_boxes
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--model", default="photos")
+    args = ap.parse_args()
+    det = Detector.load(args.model)
+    r = det.ranker
+    if r is None:
+        raise SystemExit(f"{args.model}: this model has no proposal ranker (python benchmarks/photos_box_bound.py measures its segments)")
+    own, moved = [], []
+    for item in load_dataset(args.dataset):
+        gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4)
+        if not len(gt):
+            continue
+        img = read_image(item.path)
+        wl = white_level(img)
+        o, s = det.perceive([img], wl)
+        o = o[0]
+        p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], r,
+                           det.score_features, det.top_k, det.min_area)
+        if not len(p.boxes):
+            own += [0.0] * len(gt)
+            moved += [0.0] * len(gt)
+            continue
+        own += list(box_iou_matrix(gt, p.boxes / s).max(1))
+        if r.regress:
+            pt = patches(o["image"], wl, o["pole_prob"], p, r.patch_size, r.patch_context)
+            _, d = ranker_scores(det.model, p.features, pt, boxes=True)
+            h, w = o["labels"].shape
+            moved += list(box_iou_matrix(gt, refine_boxes(p.boxes, d, (w, h)) / s).max(1))
+    own = np.array(own)
+    print(f"{args.dataset}: {len(own)} labelled poles, model {args.model}")
+    bins = [0, 0.1, 0.3, 0.5, 1.01]
+    print("best IoU of the proposals' own boxes: " + ", ".join(
+        f"[{a:g}, {min(b, 1):g}) {np.mean((own >= a) & (own < b)):.3f}" for a, b in zip(bins[:-1], bins[1:])))
+    print(f"labelled poles with a proposal box at IoU >= 0.5: {np.mean(own >= 0.5):.3f}")
+    if moved:
+        m = np.array(moved)
+        print(f"... with a moved box: {np.mean(m >= 0.5):.3f}; with either: {np.mean(np.maximum(own, m) >= 0.5):.3f}")
+
+
+if __name__ == "__main__":
+    main()
