@@ -10,7 +10,8 @@ within 1e-4, on a synthetic image and, where given, real ones) before it writes 
 is the layout :func:`polenet.export.checkpoint.load_perception` and ``polenet train
 --model.init_weights`` read (``state_dict`` with the ``net.`` prefix, ``polenet.net_config``), written
 atomically. Its optimiser state is not in the file: a fine-tune starts its optimiser afresh, as
-``init_weights`` always does.
+``init_weights`` always does. A proposal ranker (``polenet.train.fit_ranker``, a branch over the network's
+outputs) is not carried: the printed JSON says so under ``not_carried``; refit it on the new export.
 
     python -m polenet.export.from_onnx stereo --out stereo.ckpt [--check-image left.png]
 """
@@ -110,7 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"polenet from_onnx: {exc}")
         return 2
-    print(json.dumps({"checkpoint": str(args.out), "source": str(model.path), "parity": report}))
+    out = {"checkpoint": str(args.out), "source": str(model.path), "parity": report}
+    if "ranker" in model.metadata:  # a graph branch over the network's outputs, not part of the network
+        out["not_carried"] = ["ranker (refit it on the new export: python -m polenet.train.fit_ranker)"]
+    print(json.dumps(out))
     return 0
 
 

@@ -25,7 +25,10 @@ def test_a_shipped_file_round_trips_through_a_checkpoint(name, tmp_path, capsys)
 
     ckpt = tmp_path / f"{name}.ckpt"
     assert main([name, "--out", str(ckpt), "--check-image", str(DEMO)]) == 0
-    assert '"segment_mask": 0' in capsys.readouterr().out
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["parity"]["segment_mask"] == 0
+    # the photos file's proposal ranker is a branch the checkpoint cannot hold: said, not dropped silently
+    assert ("not_carried" in printed) == ("ranker" in OnnxModel.load(name).metadata) == (name == "photos")
     net, meta = load_perception(ckpt)  # what polenet export reads
     src = OnnxModel.load(name)
     assert net.config() == src.metadata["perception_config"]
