@@ -15,8 +15,8 @@ import numpy as np
 from polenet import Detector
 from polenet.data.dataset import load_dataset
 from polenet.evaluate.matching import box_iou_matrix
-from polenet.imageio import read_image, white_level
-from polenet.runtime.ranker import make_proposals, patches, ranker_scores, refine_boxes
+from polenet.runtime.ranker import patches, ranker_scores, refine_boxes
+from polenet.train.fit_ranker import photo_proposals
 
 
 def main() -> None:
@@ -30,25 +30,19 @@ def main() -> None:
         raise SystemExit(f"{args.model}: this model has no proposal ranker (python benchmarks/photos_box_bound.py measures its segments)")
     own, moved = [], []
     for item in load_dataset(args.dataset):
-        gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4)
-        if not len(gt):
+        if not any(i.category == "pole" for i in item.instances):
             continue
-        img = read_image(item.path)
-        wl = white_level(img)
-        o, s = det.perceive([img], wl)
-        o = o[0]
-        p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], r,
-                           det.score_features, det.top_k, det.min_area)
+        o, wl, p, gt = photo_proposals(det, r, item)  # IoU is the same at the working size
         if not len(p.boxes):
             own += [0.0] * len(gt)
             moved += [0.0] * len(gt)
             continue
-        own += list(box_iou_matrix(gt, p.boxes / s).max(1))
+        own += list(box_iou_matrix(gt, p.boxes).max(1))
         if r.regress:
             pt = patches(o["image"], wl, o["pole_prob"], p, r.patch_size, r.patch_context)
             _, d = ranker_scores(det.model, p.features, pt, boxes=True)
             h, w = o["labels"].shape
-            moved += list(box_iou_matrix(gt, refine_boxes(p.boxes, d, (w, h)) / s).max(1))
+            moved += list(box_iou_matrix(gt, refine_boxes(p.boxes, d, (w, h))).max(1))
     own = np.array(own)
     print(f"{args.dataset}: {len(own)} labelled poles, model {args.model}")
     bins = [0, 0.1, 0.3, 0.5, 1.01]

@@ -48,6 +48,22 @@ def _relative(path, root) -> str:
         return Path(path).name
 
 
+def photo_proposals(det, ranker: Ranker, item) -> tuple[dict, float, object, np.ndarray]:
+    """One labelled photo through ``det``'s network: its outputs (working size), white level, the
+    ranker's proposals (:func:`~polenet.runtime.ranker.make_proposals`) and the labelled pole boxes
+    ``(n, 4)`` scaled to the working size."""
+    from polenet.imageio import read_image, white_level
+
+    img = read_image(item.path)
+    wl = white_level(img)
+    outs, s = det.perceive([img], wl)
+    o = outs[0]
+    p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], ranker,
+                       det.score_features, det.top_k, det.min_area)
+    gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4) * s
+    return o, wl, p, gt
+
+
 def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
     """Per labelled image: proposal ``boxes``, ``features``, best ``iou`` with a labelled pole and that
     pole's box ``gt_box``, the labelled ``gt`` boxes (all at the model's working size), the working
@@ -55,7 +71,6 @@ def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
     from polenet import Detector
     from polenet.data.dataset import load_dataset
     from polenet.evaluate.matching import box_iou_matrix
-    from polenet.imageio import read_image, white_level
 
     det = Detector.load(model, ranker=None)
     if "pole_prob" not in det.model.output_names():
@@ -64,13 +79,7 @@ def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
     for path in datasets:
         ds = load_dataset(path)
         for item in ds:
-            img = read_image(item.path)
-            wl = white_level(img)
-            outs, s = det.perceive([img], wl)
-            o = outs[0]
-            p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], ranker,
-                               det.score_features, det.top_k, det.min_area)
-            gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4) * s
+            o, wl, p, gt = photo_proposals(det, ranker, item)
             if len(p.boxes) and len(gt):
                 m = box_iou_matrix(p.boxes, gt)
                 iou, gt_box = m.max(1), gt[m.argmax(1)]
@@ -240,7 +249,9 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
     With ``regress`` the net also moves each box: a smooth-L1 loss on the deltas to the best labelled
     pole's box (proposals at IoU >= :data:`REGRESS_IOU`), and the score's target is whether the *moved*
     box (the deltas as they are, no gradient) is at IoU >= 0.5 -- the score says whether the box the
-    detector reports is right. Held-out scoring and suppression use the moved boxes."""
+    detector reports is right. Held-out scoring and suppression use the moved boxes. (The moved box is
+    not clipped to the image here as the runtime clips it: clipped, session 18's fit scored held-out AP50
+    0.264 but ``poles-real/valid`` 0.149 against 0.174, docs/training.md; not kept.)"""
     import copy
 
     import torch
@@ -286,18 +297,7 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
             opt.step()
         if ep not in PATCH_EPOCHS:
             continue
-        net.eval()
-        with torch.no_grad():
-            for it in held:
-                if not len(it["features"]):
-                    it["rank"], it["rank_boxes"] = np.zeros(0), it["boxes"]
-                    continue
-                o = net(torch.tensor(it["features"]), torch.from_numpy(it["patches"]))
-                if regress:
-                    it["rank"] = o[0].numpy().astype(np.float64)
-                    it["rank_boxes"] = refine_boxes(it["boxes"], o[1].numpy(), it["size"])
-                else:
-                    it["rank"], it["rank_boxes"] = o.numpy().astype(np.float64), it["boxes"]
+        score_held(net.eval(), held)
         before = best
         best = _best_nms(held, f"patch ranker, epochs {ep}", best, ep)
         if best is not before:  # this epoch's state won
@@ -305,6 +305,48 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
     a, f1, thr, n_iou, ep = best
     net.load_state_dict(state)
     return net.eval(), ep, n_iou, a, f1, thr
+
+
+def score_held(net, held: list[dict]) -> None:
+    """``net``'s scores (``rank``) and reported boxes (``rank_boxes``: moved where it regresses) on each
+    of ``held``'s images."""
+    import torch
+
+    with torch.no_grad():
+        for it in held:
+            if not len(it["features"]):
+                it["rank"], it["rank_boxes"] = np.zeros(0), it["boxes"]
+                continue
+            o = net(torch.tensor(it["features"]), torch.from_numpy(it["patches"]))
+            if getattr(net, "regress", False):
+                it["rank"] = o[0].numpy().astype(np.float64)
+                it["rank_boxes"] = refine_boxes(it["boxes"], o[1].numpy(), it["size"])
+            else:
+                it["rank"], it["rank_boxes"] = o.numpy().astype(np.float64), it["boxes"]
+
+
+def ranker_ensemble(nets: list):
+    """Convolutional rankers (:func:`patch_ranker`, all regressing or none) as one: the mean of their
+    scores and, where they regress, of their box deltas. Exported as one branch like a single ranker."""
+    import torch
+
+    regress = {bool(getattr(n, "regress", False)) for n in nets}
+    if len(regress) != 1:
+        raise ValueError("an ensemble's rankers must all regress boxes or none")
+
+    class RankerEnsemble(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.members = torch.nn.ModuleList(nets)
+            self.regress = regress.pop()
+
+        def forward(self, features, patches):
+            outs = [m(features, patches) for m in self.members]
+            if self.regress:
+                return (torch.stack([o[0] for o in outs]).mean(0), torch.stack([o[1] for o in outs]).mean(0))
+            return torch.stack(outs).mean(0)
+
+    return RankerEnsemble().eval()
 
 
 def patch_branch_proto(net, n_features: int, size: int):
@@ -440,6 +482,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--patch-context", type=float, default=0.15, help="patch margin around each box, of its size")
     ap.add_argument("--regress", action="store_true",
                     help="the convolutional ranker also moves each proposal's box onto the pole's (needs --patches)")
+    ap.add_argument("--ensemble", type=int, default=1, metavar="K",
+                    help="fit K convolutional rankers (seeds seed..seed+K-1) and store their mean (needs --patches)")
     args = ap.parse_args(argv)
     try:
         cuts = tuple(float(t) for t in args.cuts.split(",") if t.strip())
@@ -449,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--cuts / --prob-cuts / --patches: {exc}")
     if args.hidden < 1:
         ap.error(f"--hidden must be >= 1, got {args.hidden}")
+    if args.ensemble < 1 or (args.ensemble > 1 and not args.patches):
+        ap.error(f"--ensemble must be >= 1 and needs --patches, got {args.ensemble}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from polenet.runtime.model import OnnxModel
     try:
@@ -463,11 +509,17 @@ def main(argv: list[str] | None = None) -> int:
             it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
         base = average_precision(held, "own", 0.5)
         if args.patches:
-            net, ep, n_iou, a, f1, thr = fit_patches(fit_items, held, args.seed, args.regress)
+            fits = [fit_patches(fit_items, held, args.seed + k, args.regress) for k in range(args.ensemble)]
+            net, ep, n_iou, a, f1, thr = fits[0]
+            if len(fits) > 1:  # the members' mean, its NMS IoU and threshold chosen on the held-out fifth again
+                net, ep = ranker_ensemble([f[0] for f in fits]), [f[1] for f in fits]
+                score_held(net, held)
+                a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(fits)} (seeds {args.seed}..)", None)
+                log.info("members' held-out AP50: %s", ", ".join(f"{f[3]:.3f}" for f in fits))
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
                             args.patches, args.patch_context, args.regress)
-            info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"patches": args.patches,
-                                                                                 "regress": args.regress}
+            info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
+                "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches))
             return _report(args, info, base, a, ranker, n_iou)

@@ -197,6 +197,10 @@ def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["photos", "--data", str(tmp_path), "--out", str(out), "--patches", "8"])
     assert "patch_size must be 0 or 16-256" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["photos", "--data", str(tmp_path), "--out", str(out), "--ensemble", "3"])
+    err = capsys.readouterr().err
+    assert "--ensemble" in err and "needs --patches" in err
     assert not out.exists()  # nothing half-written
 
 
@@ -350,3 +354,34 @@ def test_the_regressing_fit_learns_to_move_boxes_onto_their_poles():
     assert np.median(d[short, 1]) < -1.5 and np.abs(np.median(d[whole, 1])) < 0.6
     assert np.median(d[short, 1]) - np.median(d[whole, 1]) < -1.2
     assert np.abs(np.median(d[short | whole][:, [0, 2, 3]])) < 0.1  # the other edges stay
+
+
+def test_an_ensemble_of_regressing_rankers_exports_as_their_mean(ranked, tmp_path):
+    """``fit_ranker --ensemble K``'s net: the members' mean score and mean box deltas, one branch in
+    onnxruntime equal to torch; mixing regressing and plain members is refused."""
+    torch = pytest.importorskip("torch")
+    from polenet.runtime.ranker import ranker_scores
+    from polenet.train.fit_ranker import add_branch, patch_branch_proto, patch_ranker, ranker_ensemble
+
+    src, *_ = ranked
+    r = len(feature_names())
+    rng = np.random.default_rng(4)
+    torch.manual_seed(0)
+    members = [patch_ranker(r, rng.normal(size=r), rng.uniform(0.5, 2, r), regress=True).eval() for _ in range(3)]
+    with torch.no_grad():  # members that disagree on the box: their mean is none of them
+        for k, m in enumerate(members):
+            m.head[2].bias[1:] = torch.tensor([0.1 * k, -0.3 * k, 0.0, 0.2])
+    net = ranker_ensemble(members)
+    out = tmp_path / "ensemble.onnx"
+    add_branch(src, out, None, None, _ranker(patch_size=32, regress=True), {},
+               sub=patch_branch_proto(net, r, 32))
+    x = rng.normal(size=(6, r)).astype(np.float32)
+    p = rng.integers(0, 256, (6, 5, 32, 32)).astype(np.uint8)
+    with torch.no_grad():
+        each = [m(torch.from_numpy(x), torch.from_numpy(p)) for m in members]
+    s, d = ranker_scores(OnnxModel.load(str(out)), x, p, boxes=True)
+    np.testing.assert_allclose(s, np.mean([e[0].numpy() for e in each], 0), atol=1e-5)
+    np.testing.assert_allclose(d, np.mean([e[1].numpy() for e in each], 0), atol=1e-5)
+    assert np.abs(d[:, 1] - each[0][1].numpy()[:, 1]).min() > 0.05  # not the first member's alone
+    with pytest.raises(ValueError, match="regress"):
+        ranker_ensemble([members[0], patch_ranker(r, np.zeros(r), np.ones(r))])
