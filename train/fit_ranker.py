@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from polenet.errors import InputError
-from polenet.runtime.ranker import Ranker, box_deltas, feature_names, make_proposals, nms, patches, refine_boxes
+from polenet.runtime.ranker import (MAX_DELTA, Ranker, box_deltas, feature_names, make_proposals, nms, patches,
+                                    refine_boxes)
 
 log = logging.getLogger(__name__)
 
@@ -285,7 +286,7 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
                 d = torch.where(flip[:, None], _mirror(out[:, 1:]), out[:, 1:])  # back to the image's frame
                 b = boxes[idx]
                 wh = (b[:, 2:] - b[:, :2]).clamp(min=1.0).repeat(1, 2)
-                moved = b + d.detach().clamp(-3, 3) * wh
+                moved = b + d.detach().clamp(-MAX_DELTA, MAX_DELTA) * wh  # refine_boxes, unrounded, unclipped
                 target = (_box_iou_t(moved, gts[idx]) >= 0.5).to(torch.float32)
                 nr = near[idx]
                 if nr.any():

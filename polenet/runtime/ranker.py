@@ -220,12 +220,16 @@ def ranker_scores(model, features: np.ndarray, patches: np.ndarray | None = None
     return out[0].astype(np.float64)
 
 
+def _edge_scale(b: np.ndarray) -> np.ndarray:
+    """``(n, 4)``: each box's width, height, width, height (at least 1), the unit of its edges' moves."""
+    return np.maximum(np.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]] * 2, 1), 1.0)
+
+
 def box_deltas(boxes: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """The deltas that take ``boxes`` ``(n, 4)`` x0 y0 x1 y1 to ``targets``: each edge's move, over the
     box's width (x) or height (y), clipped to +-:data:`MAX_DELTA` (the inverse of :func:`refine_boxes`)."""
     b, t = np.asarray(boxes, np.float64).reshape(-1, 4), np.asarray(targets, np.float64).reshape(-1, 4)
-    size = np.maximum(np.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]] * 2, 1), 1.0)
-    return np.clip((t - b) / size, -MAX_DELTA, MAX_DELTA)
+    return np.clip((t - b) / _edge_scale(b), -MAX_DELTA, MAX_DELTA)
 
 
 def refine_boxes(boxes: np.ndarray, deltas: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -233,8 +237,7 @@ def refine_boxes(boxes: np.ndarray, deltas: np.ndarray, size: tuple[int, int]) -
     and kept inside the image of ``size`` = ``(w, h)``, at least one pixel wide and tall."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
     d = np.clip(np.asarray(deltas, np.float64).reshape(-1, 4), -MAX_DELTA, MAX_DELTA)
-    wh = np.maximum(np.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]] * 2, 1), 1.0)
-    r = np.round(b + d * wh)
+    r = np.round(b + d * _edge_scale(b))
     w, h = size
     r[:, [0, 2]] = np.clip(r[:, [0, 2]], 0, w)
     r[:, [1, 3]] = np.clip(r[:, [1, 3]], 0, h)

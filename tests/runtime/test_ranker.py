@@ -22,6 +22,16 @@ def _ranker(**kw) -> Ranker:
     return Ranker(**d)
 
 
+def _graft_patch_ranker(src: Path, out: Path, net, ranker: Ranker, rng, n: int):
+    """``net`` grafted onto ``src`` as a 32 px patch ranker branch in ``out``; the loaded file and ``n``
+    random proposal features and patches to feed it."""
+    from polenet.train.fit_ranker import add_branch, patch_branch_proto
+
+    add_branch(src, out, None, None, ranker, {}, sub=patch_branch_proto(net, len(feature_names()), 32))
+    x = rng.normal(size=(n, len(feature_names()))).astype(np.float32)
+    return OnnxModel.load(str(out)), x, rng.integers(0, 256, (n, 5, 32, 32)).astype(np.uint8)
+
+
 def test_ranker_validates_and_round_trips():
     r = _ranker()
     assert Ranker.from_metadata(r.to_json()) == r
@@ -232,7 +242,7 @@ def test_a_patch_ranker_branch_equals_its_torch_network(ranked, tmp_path):
     feeds it patches; a refit replaces it (the MLP file of the fixture is the source)."""
     torch = pytest.importorskip("torch")
     from polenet.runtime.ranker import ranker_scores
-    from polenet.train.fit_ranker import add_branch, patch_branch_proto, patch_ranker
+    from polenet.train.fit_ranker import patch_ranker
 
     src, *_ = ranked
     r = len(feature_names())
@@ -241,10 +251,7 @@ def test_a_patch_ranker_branch_equals_its_torch_network(ranked, tmp_path):
     net = patch_ranker(r, rng.normal(size=r), rng.uniform(0.5, 2, r)).eval()
     ranker = _ranker(patch_size=32, threshold=0.2)
     out = tmp_path / "patch.onnx"
-    add_branch(src, out, None, None, ranker, {}, sub=patch_branch_proto(net, r, 32))
-    model = OnnxModel.load(str(out))
-    x = rng.normal(size=(9, r)).astype(np.float32)
-    p = rng.integers(0, 256, (9, 5, 32, 32)).astype(np.uint8)
+    model, x, p = _graft_patch_ranker(src, out, net, ranker, rng, 9)
     with torch.no_grad():
         ref = net(torch.from_numpy(x), torch.from_numpy(p)).numpy()
     np.testing.assert_allclose(ranker_scores(model, x, p), ref, atol=1e-5)
@@ -283,7 +290,7 @@ def test_a_box_regressing_ranker_reports_its_boxes(ranked, tmp_path):
     moved box as the pole's bbox and the segment's own box as ``segment_bbox``."""
     torch = pytest.importorskip("torch")
     from polenet.runtime.ranker import ranker_scores, refine_boxes
-    from polenet.train.fit_ranker import add_branch, patch_branch_proto, patch_ranker
+    from polenet.train.fit_ranker import patch_ranker
 
     src, *_ = ranked
     r = len(feature_names())
@@ -296,10 +303,7 @@ def test_a_box_regressing_ranker_reports_its_boxes(ranked, tmp_path):
         net.head[2].bias[0] = 8.0  # and every proposal a pole
     ranker = _ranker(patch_size=32, threshold=0.2, regress=True)
     out = tmp_path / "regress.onnx"
-    add_branch(src, out, None, None, ranker, {}, sub=patch_branch_proto(net, r, 32))
-    model = OnnxModel.load(str(out))
-    x = rng.normal(size=(7, r)).astype(np.float32)
-    p = rng.integers(0, 256, (7, 5, 32, 32)).astype(np.uint8)
+    model, x, p = _graft_patch_ranker(src, out, net, ranker, rng, 7)
     with torch.no_grad():
         s_ref, d_ref = (t.numpy() for t in net(torch.from_numpy(x), torch.from_numpy(p)))
     s, d = ranker_scores(model, x, p, boxes=True)
@@ -361,7 +365,7 @@ def test_an_ensemble_of_regressing_rankers_exports_as_their_mean(ranked, tmp_pat
     onnxruntime equal to torch; mixing regressing and plain members is refused."""
     torch = pytest.importorskip("torch")
     from polenet.runtime.ranker import ranker_scores
-    from polenet.train.fit_ranker import add_branch, patch_branch_proto, patch_ranker, ranker_ensemble
+    from polenet.train.fit_ranker import patch_ranker, ranker_ensemble
 
     src, *_ = ranked
     r = len(feature_names())
@@ -373,13 +377,10 @@ def test_an_ensemble_of_regressing_rankers_exports_as_their_mean(ranked, tmp_pat
             m.head[2].bias[1:] = torch.tensor([0.1 * k, -0.3 * k, 0.0, 0.2])
     net = ranker_ensemble(members)
     out = tmp_path / "ensemble.onnx"
-    add_branch(src, out, None, None, _ranker(patch_size=32, regress=True), {},
-               sub=patch_branch_proto(net, r, 32))
-    x = rng.normal(size=(6, r)).astype(np.float32)
-    p = rng.integers(0, 256, (6, 5, 32, 32)).astype(np.uint8)
+    model, x, p = _graft_patch_ranker(src, out, net, _ranker(patch_size=32, regress=True), rng, 6)
     with torch.no_grad():
         each = [m(torch.from_numpy(x), torch.from_numpy(p)) for m in members]
-    s, d = ranker_scores(OnnxModel.load(str(out)), x, p, boxes=True)
+    s, d = ranker_scores(model, x, p, boxes=True)
     np.testing.assert_allclose(s, np.mean([e[0].numpy() for e in each], 0), atol=1e-5)
     np.testing.assert_allclose(d, np.mean([e[1].numpy() for e in each], 0), atol=1e-5)
     assert np.abs(d[:, 1] - each[0][1].numpy()[:, 1]).min() > 0.05  # not the first member's alone
