@@ -1,5 +1,7 @@
 """Upper bound of a ranker model's boxes on labelled photos: how many labelled poles have *any* proposal
-box at IoU >= 0.5, with the proposals' own boxes and, for a box-regressing ranker, with the moved ones.
+box at IoU >= 0.5, with the proposals' own boxes and, for a box-regressing ranker, with the moved ones,
+and how many of those the ranker's suppression (``nms_iou``) and painting (``min_area``) keep: what the
+detector's candidates can reach at most (a bound on the evaluation's highest recall).
 
 No classifier can find a pole that no box covers; this says whether the proposals or the scoring is what
 limits the AP50 (docs/evaluation.md, sessions 16-17). Best IoU per labelled pole, in bins.
@@ -15,7 +17,7 @@ import numpy as np
 from polenet import Detector
 from polenet.data.dataset import load_dataset
 from polenet.evaluate.matching import box_iou_matrix
-from polenet.runtime.ranker import patches, ranker_scores, refine_boxes
+from polenet.runtime.ranker import nms, paint, patches, ranker_scores, refine_boxes
 from polenet.train.fit_ranker import photo_proposals
 
 
@@ -28,21 +30,28 @@ def main() -> None:
     r = det.ranker
     if r is None:
         raise SystemExit(f"{args.model}: this model has no proposal ranker (python benchmarks/photos_box_bound.py measures its segments)")
-    own, moved = [], []
+    own, moved, kept, painted = [], [], [], []
     for item in load_dataset(args.dataset):
         if not any(i.category == "pole" for i in item.instances):
             continue
         o, wl, p, gt = photo_proposals(det, r, item)  # IoU is the same at the working size
         if not len(p.boxes):
-            own += [0.0] * len(gt)
-            moved += [0.0] * len(gt)
+            for v in (own, kept, painted) + ((moved,) if r.regress else ()):
+                v += [0.0] * len(gt)
             continue
         own += list(box_iou_matrix(gt, p.boxes).max(1))
+        pt = patches(o["image"], wl, o["pole_prob"], p, r.patch_size, r.patch_context) if r.patch_size else None
         if r.regress:
-            pt = patches(o["image"], wl, o["pole_prob"], p, r.patch_size, r.patch_context)
-            _, d = ranker_scores(det.model, p.features, pt, boxes=True)
+            s, d = ranker_scores(det.model, p.features, pt, boxes=True)
             h, w = o["labels"].shape
-            moved += list(box_iou_matrix(gt, refine_boxes(p.boxes, d, (w, h))).max(1))
+            boxes = refine_boxes(p.boxes, d, (w, h))
+            moved += list(box_iou_matrix(gt, boxes).max(1))
+        else:
+            s, boxes = ranker_scores(det.model, p.features, pt), p.boxes
+        keep = nms(boxes, s, r.nms_iou)  # as polenet.runtime.ranker.rank does
+        kept += list(box_iou_matrix(gt, boxes[keep]).max(1))
+        idx = paint(p, keep, s, det.min_area, which=True)[3]
+        painted += list(box_iou_matrix(gt, boxes[idx]).max(1)) if len(idx) else [0.0] * len(gt)
     own = np.array(own)
     print(f"{args.dataset}: {len(own)} labelled poles, model {args.model}")
     bins = [0, 0.1, 0.3, 0.5, 1.01]
@@ -52,6 +61,8 @@ def main() -> None:
     if moved:
         m = np.array(moved)
         print(f"... with a moved box: {np.mean(m >= 0.5):.3f}; with either: {np.mean(np.maximum(own, m) >= 0.5):.3f}")
+    print(f"... with a box the suppression keeps (NMS IoU {r.nms_iou:g}): {np.mean(np.array(kept) >= 0.5):.3f}; "
+          f"and painting keeps: {np.mean(np.array(painted) >= 0.5):.3f}")
 
 
 if __name__ == "__main__":
