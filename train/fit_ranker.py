@@ -179,10 +179,11 @@ def mlp_numpy(norm: dict, state: dict, x: np.ndarray) -> np.ndarray:
 PATCH_EPOCHS = (2, 4, 6, 8, 10)
 
 
-def patch_ranker(n_features: int, mean: np.ndarray, std: np.ndarray, regress: bool = False):
+def patch_ranker(n_features: int, mean: np.ndarray, std: np.ndarray, regress: bool = False, spatial: int = 0):
     """The convolutional ranker: four 3x3 conv / batch norm / ReLU / 2x2 max-pool blocks (16, 32, 48, 64
-    channels) over the 5-channel patch, averaged, joined to the normalised features, then 32 tanh units and
-    a sigmoid. ``forward(features (N, R) float32, patches (N, 5, S, S) uint8) -> (N,)``; with ``regress``
+    channels) over the 5-channel patch, averaged over the patch (or, with ``spatial`` = the patch side S,
+    kept as its (S/16)^2 cells, flattened: where in the box the pole lies), joined to the normalised
+    features, then 32 tanh units and a sigmoid. ``forward(features (N, R) float32, patches (N, 5, S, S) uint8) -> (N,)``; with ``regress``
     also four linear outputs from the same 32 units, the box deltas of
     :func:`polenet.runtime.ranker.box_deltas`: ``-> ((N,), (N, 4))``."""
     import torch
@@ -197,7 +198,9 @@ def patch_ranker(n_features: int, mean: np.ndarray, std: np.ndarray, regress: bo
                 layers += [torch.nn.Conv2d(a, b, 3, padding=1), torch.nn.BatchNorm2d(b), torch.nn.ReLU(),
                            torch.nn.MaxPool2d(2)]
             self.cnn = torch.nn.Sequential(*layers)
-            self.head = torch.nn.Sequential(torch.nn.Linear(64 + n_features, 32), torch.nn.Tanh(),
+            self.spatial = bool(spatial)
+            cells = (spatial // 16) ** 2 if spatial else 1
+            self.head = torch.nn.Sequential(torch.nn.Linear(64 * cells + n_features, 32), torch.nn.Tanh(),
                                             torch.nn.Linear(32, 5 if regress else 1))
             self.regress = regress
             if regress:
@@ -206,7 +209,8 @@ def patch_ranker(n_features: int, mean: np.ndarray, std: np.ndarray, regress: bo
                     self.head[2].bias[1:].zero_()
 
         def outputs(self, features, patches):
-            z = self.cnn(patches.to(torch.float32) / 255.0).mean((2, 3))
+            z = self.cnn(patches.to(torch.float32) / 255.0)
+            z = z.flatten(1) if self.spatial else z.mean((2, 3))
             return self.head(torch.cat([z, (features - self.mean) / self.std], 1))
 
         def logits(self, features, patches):
@@ -241,7 +245,7 @@ def _mirror(d):
     return torch.stack([-d[:, 2], d[:, 1], -d[:, 0], d[:, 3]], 1)
 
 
-def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: bool = False
+def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: bool = False, spatial: bool = False
                 ) -> tuple[object, int, float, float, float]:
     """Fit the convolutional ranker on ``items`` (mirror augmentation, Adam, batch 128); after every
     epoch of :data:`PATCH_EPOCHS` score ``held`` and keep the best state by its AP50 over
@@ -259,7 +263,8 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
 
     torch.manual_seed(seed)
     x, y, pw = _targets(items)
-    net = patch_ranker(x.shape[1], x.mean(0), x.std(0) + 1e-6, regress)
+    net = patch_ranker(x.shape[1], x.mean(0), x.std(0) + 1e-6, regress,
+                       items[0]["patches"].shape[-1] if spatial else 0)
     f = torch.tensor(x, dtype=torch.float32)
     p = torch.from_numpy(np.concatenate([it["patches"] for it in items]))
     yt = torch.from_numpy(y)
@@ -483,6 +488,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--patch-context", type=float, default=0.15, help="patch margin around each box, of its size")
     ap.add_argument("--regress", action="store_true",
                     help="the convolutional ranker also moves each proposal's box onto the pole's (needs --patches)")
+    ap.add_argument("--spatial", action="store_true",
+                    help="the convolutional ranker keeps its last feature map's cells (flattened) instead of "
+                         "averaging them (needs --patches, a multiple of 16)")
     ap.add_argument("--ensemble", type=int, default=1, metavar="K",
                     help="fit K convolutional rankers (seeds seed..seed+K-1) and store their mean (needs --patches)")
     args = ap.parse_args(argv)
@@ -496,6 +504,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--hidden must be >= 1, got {args.hidden}")
     if args.ensemble < 1 or (args.ensemble > 1 and not args.patches):
         ap.error(f"--ensemble must be >= 1 and needs --patches, got {args.ensemble}")
+    if args.spatial and (not args.patches or args.patches % 16):
+        ap.error(f"--spatial needs --patches, a multiple of 16, got {args.patches}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from polenet.runtime.model import OnnxModel
     try:
@@ -510,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
             it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
         base = average_precision(held, "own", 0.5)
         if args.patches:
-            fits = [fit_patches(fit_items, held, args.seed + k, args.regress) for k in range(args.ensemble)]
+            fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial) for k in range(args.ensemble)]
             net, ep, n_iou, a, f1, thr = fits[0]
             if len(fits) > 1:  # the members' mean, its NMS IoU and threshold chosen on the held-out fifth again
                 net, ep = ranker_ensemble([f[0] for f in fits]), [f[1] for f in fits]
@@ -520,7 +530,7 @@ def main(argv: list[str] | None = None) -> int:
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
                             args.patches, args.patch_context, args.regress)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
-                "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble}
+                "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches))
             return _report(args, info, base, a, ranker, n_iou)

@@ -211,6 +211,10 @@ def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
         main(["photos", "--data", str(tmp_path), "--out", str(out), "--ensemble", "3"])
     err = capsys.readouterr().err
     assert "--ensemble" in err and "needs --patches" in err
+    for bad in (["--spatial"], ["--spatial", "--patches", "40"]):
+        with pytest.raises(SystemExit):
+            main(["photos", "--data", str(tmp_path), "--out", str(out)] + bad)
+        assert "--spatial needs --patches, a multiple of 16" in capsys.readouterr().err
     assert not out.exists()  # nothing half-written
 
 
@@ -386,3 +390,35 @@ def test_an_ensemble_of_regressing_rankers_exports_as_their_mean(ranked, tmp_pat
     assert np.abs(d[:, 1] - each[0][1].numpy()[:, 1]).min() > 0.05  # not the first member's alone
     with pytest.raises(ValueError, match="regress"):
         ranker_ensemble([members[0], patch_ranker(r, np.zeros(r), np.ones(r))])
+
+
+def test_a_spatial_patch_ranker_sees_where_in_the_patch_the_pole_is(ranked, tmp_path):
+    """``fit_ranker --spatial``: the last feature map's cells are flattened, not averaged, so the head
+    weighs each cell on its own (a column on the patch's left and on its right score apart); exported,
+    its scores and box deltas in onnxruntime equal torch's."""
+    torch = pytest.importorskip("torch")
+    from polenet.runtime.ranker import ranker_scores
+    from polenet.train.fit_ranker import patch_ranker
+
+    src, *_ = ranked
+    r = len(feature_names())
+    rng = np.random.default_rng(7)
+    torch.manual_seed(0)
+    net = patch_ranker(r, np.zeros(r), np.ones(r), regress=True, spatial=32).eval()
+    assert net.head[0].in_features == 64 * 4 + r  # 32 px -> 2x2 cells of 64 channels
+    model, x, p = _graft_patch_ranker(src, tmp_path / "spatial.onnx", net, _ranker(patch_size=32, regress=True), rng, 5)
+    with torch.no_grad():
+        s_t, d_t = net(torch.from_numpy(x), torch.from_numpy(p))
+    s, d = ranker_scores(model, x, p, boxes=True)
+    np.testing.assert_allclose(s, s_t.numpy(), atol=1e-5)
+    np.testing.assert_allclose(d, d_t.numpy(), atol=1e-5)
+    # a pole-like bright column on the left of the patch against the same column on the right
+    left = np.zeros((1, 5, 32, 32), np.uint8)
+    left[:, :, :, 4:10] = 255
+    right = left[:, :, :, ::-1].copy()
+    feats = np.zeros((1, r), np.float32)
+    with torch.no_grad():
+        net.head[0].weight.zero_()
+        net.head[0].weight[0, :64 * 4] = torch.linspace(-1, 1, 64 * 4)
+        a = [float(net(torch.from_numpy(feats), torch.from_numpy(q))[0]) for q in (left, right)]
+    assert abs(a[0] - a[1]) > 1e-3
