@@ -126,10 +126,7 @@ def _report(name: str, err: np.ndarray, d: np.ndarray, d_gt: np.ndarray, near: n
           f"refused {near[~matched].mean() if (~matched).any() else np.nan:.2f}")
 
 
-def _cli(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if "--diagnose" not in argv:
-        return main(argv)
+def _diagnose_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description="where polenet's Middlebury matches lose the within-1 % fraction")
     ap.add_argument("data_dir", type=Path)
     ap.add_argument("--diagnose", action="store_true")
@@ -137,7 +134,16 @@ def _cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--texture", type=float, default=4.0)
     ap.add_argument("--options", type=json.loads, default={}, help="StereoMatcher keyword arguments, as JSON")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if "--diagnose" not in argv:
+        if "-h" in argv or "--help" in argv:  # the benchmark's own help follows; say the other mode exists
+            print("with --diagnose: " + _diagnose_parser().format_usage())
+        return main(argv)
+    args = _diagnose_parser().parse_args(argv)
     if not args.data_dir.is_dir():
         print(f"{args.data_dir}: not a folder", file=sys.stderr)
         return 2
