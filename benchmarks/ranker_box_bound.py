@@ -17,7 +17,7 @@ import numpy as np
 from polenet import Detector
 from polenet.data.dataset import load_dataset
 from polenet.evaluate.matching import box_iou_matrix
-from polenet.runtime.ranker import nms, paint, patches, ranker_scores, refine_boxes
+from polenet.runtime.ranker import patches, ranker_scores, refine_boxes, suppress
 from polenet.train.fit_ranker import photo_proposals
 
 
@@ -48,9 +48,8 @@ def main() -> None:
             moved += list(box_iou_matrix(gt, boxes).max(1))
         else:
             s, boxes = ranker_scores(det.model, p.features, pt), p.boxes
-        keep = nms(boxes, s, r.nms_iou)  # as polenet.runtime.ranker.rank does
+        keep, *_, idx = suppress(p, s, boxes, r, det.min_area)  # as polenet.runtime.ranker.rank ends
         kept += list(box_iou_matrix(gt, boxes[keep]).max(1))
-        idx = paint(p, keep, s, det.min_area, which=True)[3]
         painted += list(box_iou_matrix(gt, boxes[idx]).max(1)) if len(idx) else [0.0] * len(gt)
     own = np.array(own)
     print(f"{args.dataset}: {len(own)} labelled poles, model {args.model}")

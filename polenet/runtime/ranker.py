@@ -26,7 +26,7 @@ import numpy as np
 from polenet.runtime.features import FEATURE_NAMES, PIXEL_SCORE, label_top_k, segment_features
 
 __all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
-           "ranker_scores", "rank", "refine_boxes", "box_deltas"]
+           "ranker_scores", "rank", "refine_boxes", "box_deltas", "suppress"]
 
 #: a regressed box edge moves by at most this many of the proposal's width / height
 MAX_DELTA = 3.0
@@ -264,12 +264,21 @@ def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: n
         pt = patches(image, white_level, pole_prob, props, ranker.patch_size, ranker.patch_context)
     if not ranker.regress:
         s = ranker_scores(model, props.features, pt)
-        return (*paint(props, nms(props.boxes, s, ranker.nms_iou), s, min_area), None)
+        return (*suppress(props, s, props.boxes, ranker, min_area)[1:4], None)
     s, d = ranker_scores(model, props.features, pt, boxes=True)
     h, w = labels.shape
     boxes = refine_boxes(props.boxes, d, (w, h))
-    labels, stats, scores, index = paint(props, nms(boxes, s, ranker.nms_iou), s, min_area, which=True)
+    _, labels, stats, scores, index = suppress(props, s, boxes, ranker, min_area)
     return labels, stats, scores, boxes[index].astype(np.int64).reshape(-1, 4)
+
+
+def suppress(props: Proposals, scores: np.ndarray, boxes: np.ndarray, ranker: Ranker, min_area: int
+             ) -> tuple[np.ndarray, ...]:
+    """The ranker's last step on scored proposals: :func:`nms` at ``ranker.nms_iou`` on ``boxes`` (the
+    proposals' own, or a regressing ranker's moved ones), then :func:`paint`. Returns the NMS survivors'
+    indices and :func:`paint`'s ``labels``, ``stats``, ``scores`` and proposal index of each label."""
+    keep = nms(boxes, scores, ranker.nms_iou)
+    return (keep,) + paint(props, keep, scores, min_area, which=True)
 
 
 def patches(image: np.ndarray, white_level: float, pole_prob: np.ndarray, props: Proposals, size: int = 48,
