@@ -148,6 +148,7 @@ def fit(items: list[dict], hidden: int, seed: int = 0) -> tuple[dict, dict]:
     import torch
 
     torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed + 1000)
     x, y, pw = _targets(items)
     mu, sd = x.mean(0), x.std(0) + 1e-6
     xt = torch.tensor((x - mu) / sd, dtype=torch.float32)
@@ -245,8 +246,26 @@ def _mirror(d):
     return torch.stack([-d[:, 2], d[:, 1], -d[:, 0], d[:, 3]], 1)
 
 
-def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: bool = False, spatial: bool = False
-                ) -> tuple[object, int, float, float, float]:
+def _photometric(pb, gen):
+    """Patches ``(n, 5, S, S)`` uint8 with their three image channels jittered as a different camera
+    and exposure would give them (float32 out, 0-255): a gain of 0.6-1.5 (log-uniform), each channel's own
+    of 0.9-1.1, an offset of +-20 levels and a gamma of 0.7-1.4; the mask and probability channels as they
+    are."""
+    import torch
+
+    n = pb.shape[0]
+    x = pb.to(torch.float32)
+    img = x[:, :3] / 255.0
+    gamma = torch.exp(torch.empty(n, 1, 1, 1).uniform_(np.log(0.7), np.log(1.4), generator=gen))
+    gain = torch.exp(torch.empty(n, 1, 1, 1).uniform_(np.log(0.6), np.log(1.5), generator=gen))
+    gain = gain * torch.empty(n, 3, 1, 1).uniform_(0.9, 1.1, generator=gen)
+    offset = torch.empty(n, 1, 1, 1).uniform_(-20.0 / 255, 20.0 / 255, generator=gen)
+    img = (img.clamp(min=0) ** gamma * gain + offset).clamp(0.0, 1.0) * 255.0
+    return torch.cat([img, x[:, 3:]], 1)
+
+
+def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: bool = False, spatial: bool = False,
+                photometric: bool = False) -> tuple[object, int, float, float, float]:
     """Fit the convolutional ranker on ``items`` (mirror augmentation, Adam, batch 128); after every
     epoch of :data:`PATCH_EPOCHS` score ``held`` and keep the best state by its AP50 over
     :data:`NMS_IOUS`. Returns the net (at that state), its epochs, NMS IoU, AP50 and best-F1 threshold.
@@ -256,12 +275,15 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
     box (the deltas as they are, no gradient) is at IoU >= 0.5 -- the score says whether the box the
     detector reports is right. Held-out scoring and suppression use the moved boxes. (The moved box is
     not clipped to the image here as the runtime clips it: clipped, session 18's fit scored held-out AP50
-    0.264 but ``poles-real/valid`` 0.149 against 0.174, docs/training.md; not kept.)"""
+    0.264 but ``poles-real/valid`` 0.149 against 0.174, docs/training.md; not kept.)
+
+    With ``photometric`` each training patch's image channels are also jittered (:func:`_photometric`)."""
     import copy
 
     import torch
 
     torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed + 1000)
     x, y, pw = _targets(items)
     net = patch_ranker(x.shape[1], x.mean(0), x.std(0) + 1e-6, regress,
                        items[0]["patches"].shape[-1] if spatial else 0)
@@ -284,6 +306,8 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
             pb = p[idx]
             flip = torch.rand(len(idx)) < 0.5
             pb = torch.where(flip[:, None, None, None], pb.flip(3), pb)
+            if photometric:
+                pb = _photometric(pb, gen)
             out = net.outputs(f[idx], pb)
             target = yt[idx]
             loss = 0.0
@@ -491,6 +515,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spatial", action="store_true",
                     help="the convolutional ranker keeps its last feature map's cells (flattened) instead of "
                          "averaging them (needs --patches, a multiple of 16)")
+    ap.add_argument("--photometric", action="store_true",
+                    help="the convolutional ranker's training patches get random gain, colour balance, offset "
+                         "and gamma (needs --patches)")
     ap.add_argument("--ensemble", type=int, default=1, metavar="K",
                     help="fit K convolutional rankers (seeds seed..seed+K-1) and store their mean (needs --patches)")
     args = ap.parse_args(argv)
@@ -504,6 +531,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--hidden must be >= 1, got {args.hidden}")
     if args.ensemble < 1 or (args.ensemble > 1 and not args.patches):
         ap.error(f"--ensemble must be >= 1 and needs --patches, got {args.ensemble}")
+    if args.photometric and not args.patches:
+        ap.error("--photometric needs --patches")
     if args.spatial and (not args.patches or args.patches % 16):
         ap.error(f"--spatial needs --patches, a multiple of 16, got {args.patches}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -520,7 +549,8 @@ def main(argv: list[str] | None = None) -> int:
             it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
         base = average_precision(held, "own", 0.5)
         if args.patches:
-            fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial) for k in range(args.ensemble)]
+            fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial, args.photometric)
+                    for k in range(args.ensemble)]
             net, ep, n_iou, a, f1, thr = fits[0]
             if len(fits) > 1:  # the members' mean, its NMS IoU and threshold chosen on the held-out fifth again
                 net, ep = ranker_ensemble([f[0] for f in fits]), [f[1] for f in fits]
@@ -530,7 +560,8 @@ def main(argv: list[str] | None = None) -> int:
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
                             args.patches, args.patch_context, args.regress)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
-                "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial}
+                "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
+                "photometric": args.photometric}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches))
             return _report(args, info, base, a, ranker, n_iou)

@@ -215,7 +215,30 @@ def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(["photos", "--data", str(tmp_path), "--out", str(out)] + bad)
         assert "--spatial needs --patches, a multiple of 16" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["photos", "--data", str(tmp_path), "--out", str(out), "--photometric"])
+    assert "--photometric needs --patches" in capsys.readouterr().err
     assert not out.exists()  # nothing half-written
+
+
+def test_photometric_jitter_changes_the_image_channels_only_and_stays_in_range():
+    torch = pytest.importorskip("torch")
+    from polenet.train.fit_ranker import _photometric
+
+    g = torch.Generator().manual_seed(0)
+    pb = torch.randint(0, 256, (64, 5, 12, 12), dtype=torch.uint8)
+    out = _photometric(pb, g)
+    assert out.dtype == torch.float32 and out.shape == pb.shape
+    assert torch.equal(out[:, 3:], pb[:, 3:].to(torch.float32))  # mask and probability untouched
+    assert out.min() >= 0 and out.max() <= 255
+    change = (out[:, :3] - pb[:, :3].to(torch.float32)).abs().mean((1, 2, 3))
+    assert (change > 1.0).float().mean() > 0.8  # most patches are visibly changed
+    # a patch's pixel order is kept: the jitter is a monotone map of each channel's values
+    a, b = pb[0, 0].flatten().to(torch.float32), out[0, 0].flatten()
+    order = torch.argsort(a)
+    assert torch.all(torch.diff(b[order]) >= -1e-4)
+    # the same generator state, the same jitter (seeded fits repeat)
+    assert torch.equal(_photometric(pb, torch.Generator().manual_seed(0)), out)
 
 
 def test_patches_hold_the_image_the_mask_and_the_probability():
