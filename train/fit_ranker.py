@@ -65,7 +65,7 @@ def photo_proposals(det, ranker: Ranker, item) -> tuple[dict, float, object, np.
     return o, wl, p, gt
 
 
-def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
+def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | None = None) -> list[dict]:
     """Per labelled image: proposal ``boxes``, ``features``, best ``iou`` with a labelled pole and that
     pole's box ``gt_box``, the labelled ``gt`` boxes (all at the model's working size), the working
     ``size`` (w, h) and the photo's ``group`` name."""
@@ -74,6 +74,8 @@ def collect(model: str, datasets: list[str], ranker: Ranker) -> list[dict]:
     from polenet.evaluate.matching import box_iou_matrix
 
     det = Detector.load(model, ranker=None)
+    if work_side:
+        det.work_side = int(work_side)
     if "pole_prob" not in det.model.output_names():
         raise InputError(det.model.path, "the ranker needs a pixel-score model (a pole_prob output)")
     items = []
@@ -473,9 +475,11 @@ def _mlp_branch(g, norm: dict, state: dict, r: int) -> None:
 
 
 def add_branch(src: Path, out: Path, norm: dict | None, state: dict | None, ranker: Ranker, fit_info: dict,
-               sub=None) -> None:
+               sub=None, work_side: int | None = None) -> None:
     """Copy ``src`` to ``out`` with the ranker branch and its metadata (module doc); checked, atomic.
-    The branch is the MLP of ``norm`` / ``state``, or ``sub`` (:func:`patch_branch_proto`) for a patch ranker."""
+    The branch is the MLP of ``norm`` / ``state``, or ``sub`` (:func:`patch_branch_proto`) for a patch ranker.
+    ``work_side``: also the metadata ``work_side`` (the size the ranker was fitted at, which the detector
+    then runs the file at)."""
     import onnx
 
     from polenet.atomic import atomic_path
@@ -487,9 +491,12 @@ def add_branch(src: Path, out: Path, norm: dict | None, state: dict | None, rank
         _graft(model, sub, ranker)
     else:
         _mlp_branch(g, norm, state, len(ranker.features))
-    keep = [(p.key, p.value) for p in model.metadata_props if p.key not in ("ranker", "ranker_fit")]
+    new = [("ranker", ranker.to_json()), ("ranker_fit", json.dumps(fit_info))]
+    if work_side:
+        new.append(("work_side", json.dumps(int(work_side))))
+    keep = [(p.key, p.value) for p in model.metadata_props if p.key not in {k for k, _ in new}]
     del model.metadata_props[:]
-    for k, v in keep + [("ranker", ranker.to_json()), ("ranker_fit", json.dumps(fit_info))]:
+    for k, v in keep + new:
         e = model.metadata_props.add()
         e.key, e.value = k, v
     onnx.checker.check_model(model)
@@ -515,6 +522,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spatial", action="store_true",
                     help="the convolutional ranker keeps its last feature map's cells (flattened) instead of "
                          "averaging them (needs --patches, a multiple of 16)")
+    ap.add_argument("--work-side", type=int, default=None, metavar="PX",
+                    help="run the model with each image resized (up or down) to this longest side, fit the "
+                         "ranker there and store the side in the file (metadata work_side), so that the "
+                         "detector runs it so (default: the file's own working size)")
     ap.add_argument("--photometric", action="store_true",
                     help="the convolutional ranker's training patches get random gain, colour balance, offset "
                          "and gamma (needs --patches)")
@@ -531,6 +542,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--hidden must be >= 1, got {args.hidden}")
     if args.ensemble < 1 or (args.ensemble > 1 and not args.patches):
         ap.error(f"--ensemble must be >= 1 and needs --patches, got {args.ensemble}")
+    if args.work_side is not None and not 16 <= args.work_side <= 8192:
+        ap.error(f"--work-side must be 16-8192 pixels, got {args.work_side}")
     if args.photometric and not args.patches:
         ap.error("--photometric needs --patches")
     if args.spatial and (not args.patches or args.patches % 16):
@@ -539,7 +552,7 @@ def main(argv: list[str] | None = None) -> int:
     from polenet.runtime.model import OnnxModel
     try:
         src = OnnxModel.load(args.model)
-        items = collect(args.model, args.data, probe)
+        items = collect(args.model, args.data, probe, args.work_side)
         hold = [int(hashlib.md5(it["group"].encode()).hexdigest(), 16) % 5 == 0 for it in items]
         fit_items = [it for it, h in zip(items, hold) if not h]
         held = [it for it, h in zip(items, hold) if h]
@@ -561,9 +574,9 @@ def main(argv: list[str] | None = None) -> int:
                             args.patches, args.patch_context, args.regress)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
-                "photometric": args.photometric}
+                "photometric": args.photometric, "work_side": args.work_side}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
-                       sub=patch_branch_proto(net, len(feature_names()), args.patches))
+                       sub=patch_branch_proto(net, len(feature_names()), args.patches), work_side=args.work_side)
             return _report(args, info, base, a, ranker, n_iou)
         norm, states = fit(fit_items, args.hidden, args.seed)
         best = None
@@ -575,7 +588,7 @@ def main(argv: list[str] | None = None) -> int:
         a, f1, thr, n_iou, ep = best
         ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names())
         info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"hidden": args.hidden}
-        add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info)
+        add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info, work_side=args.work_side)
     except InputError as exc:
         print(f"polenet fit_ranker: {exc}")
         return 2

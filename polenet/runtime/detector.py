@@ -60,10 +60,11 @@ class _Segments:
 
 
 def _upsample_labels(labels: np.ndarray, stats: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Labels of the perception's (smaller) size brought to the image's ``size`` = ``(w, h)`` by nearest
+    """Labels of the perception's size brought to the image's ``size`` = ``(w, h)`` by nearest
     neighbour, with each segment's OpenCV stats ``[x, y, w, h, area]`` recomputed at that size. Each
-    segment is searched for only in its small box scaled up (with a pixel of margin): nearest-neighbour
-    upsampling puts no pixel of a label outside it."""
+    segment is searched for only in its box scaled (with a pixel of margin): nearest-neighbour
+    resampling puts no pixel of a label outside it. Brought down (a working size above the image's),
+    a segment may lose every pixel: its stats are then all zero."""
     w, h = size
     sh, sw = labels.shape
     big = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
@@ -184,6 +185,12 @@ class Detector:
         # that size and its segments are brought back to full size for the geometry
         ms = meta.get("max_side")
         self.max_side = int(ms) if isinstance(ms, (int, float)) and ms and ms > 0 else None
+        # ... or the perception runs with the image resized, up or down, to this longest side (a model
+        # whose proposals and ranker were fitted at that size: small poles resolved, docs/perception.md 5c)
+        ws = meta.get("work_side")
+        if ws is not None and not (isinstance(ws, (int, float)) and 16 <= ws <= 8192):
+            raise InputError(model.path, f"work_side metadata must be a side in pixels (16-8192), got {ws!r}")
+        self.work_side = int(ws) if ws is not None else None
         self.sigma_px = float(sigma_px)
 
     @classmethod
@@ -218,10 +225,14 @@ class Detector:
         h, w = images[0].shape[:2]
         gain = self.exposure.gain(images[0], wl) if self.exposure is not None else 1.0  # the left image's
         scale = 1.0
-        if self.max_side and max(h, w) > self.max_side:
+        if self.work_side and max(h, w) != self.work_side:
+            scale = self.work_side / max(h, w)
+        elif self.max_side and max(h, w) > self.max_side:
             scale = self.max_side / max(h, w)
+        if scale != 1.0:
             size = (max(8, round(w * scale)), max(8, round(h * scale)))
-            images = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in images]
+            interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
+            images = [cv2.resize(im, size, interpolation=interp) for im in images]
         outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",), gain=gain)
         for o, im in zip(outs, images):
             o["image"] = im  # at the working size
@@ -254,7 +265,14 @@ class Detector:
                     boxes = np.round(boxes * np.array([w / sw, h / sh] * 2)).astype(np.int64)
                     boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, w)
                     boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, h)
-            result.append(_Segments(labels, stats, np.asarray(o["scores"], np.float64), boxes))
+            scores = np.asarray(o["scores"], np.float64)
+            gone = stats[:, 4] == 0  # (a working size above the image's: a thin segment may not survive the way back)
+            if gone.any():
+                lut = np.zeros(len(stats) + 1, np.int32)
+                lut[1:][~gone] = np.arange(1, int((~gone).sum()) + 1, dtype=np.int32)
+                labels, stats, scores = lut[labels], stats[~gone], scores[~gone]
+                boxes = None if boxes is None else boxes[~gone]
+            result.append(_Segments(labels, stats, scores, boxes))
         return result
 
     def detect(self, left: np.ndarray, right: np.ndarray | None = None, rig: StereoRig | None = None,

@@ -294,3 +294,69 @@ def test_16bit_pair_gives_the_8bit_pair_3d(demo):
     np.testing.assert_allclose(b[0].position, a[0].position, atol=2e-3)
     np.testing.assert_allclose(b[0].axis, a[0].axis, atol=1e-3)
     assert b[0].diameter == pytest.approx(a[0].diameter, abs=2e-4)  # 0.1 mm here
+
+
+def _with_metadata(src: str, out: Path, **values) -> Path:
+    """A copy of a shipped model with metadata entries set (JSON values)."""
+    import onnx
+
+    model = onnx.load(str(OnnxModel.load(src).path))
+    props = {p.key: p.value for p in model.metadata_props}
+    props.update({k: json.dumps(v) if not isinstance(v, str) else v for k, v in values.items()})
+    del model.metadata_props[:]
+    for k, v in props.items():
+        e = model.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.save_model(model, str(out))
+    return out
+
+
+def test_work_side_resizes_the_perception_up_or_down(demo, tmp_path):
+    pytest.importorskip("onnx")
+    rig = StereoRig.load(demo / "calib.yaml")
+    left, right = cv2.imread(str(demo / "left.png")), cv2.imread(str(demo / "right.png"))
+    base = Detector.load("stereo-fast", rig=rig).detect(left, right).to_json()
+    # stereo-fast runs at max_side 384 on the 768-px pair: work_side 384 is the same working size
+    same = Detector.load(_with_metadata("stereo-fast", tmp_path / "same.onnx", work_side=384), rig=rig)
+    assert same.work_side == 384
+    doc = same.detect(left, right).to_json()
+    assert [p["left"]["bbox"] for p in doc["poles"]] == [p["left"]["bbox"] for p in base["poles"]]
+    assert [p["score"] for p in doc["poles"]] == pytest.approx([p["score"] for p in base["poles"]])
+    # above the image's size: the perception runs on the upscaled pair, the segments come back to 768 px
+    up = Detector.load(_with_metadata("stereo-fast", tmp_path / "up.onnx", work_side=1000), rig=rig)
+    segs = up.segments([left, right], 255.0)
+    for s in segs:
+        assert s.labels.shape == left.shape[:2]
+        assert len(s.stats) and (s.stats[:, 4] > 0).all()
+        for i in range(len(s.stats)):
+            ys, xs = np.nonzero(s.labels == i + 1)
+            x, y, w, h, area = s.stats[i]
+            assert area == xs.size and (x, y, w, h) == (xs.min(), ys.min(), xs.max() - xs.min() + 1,
+                                                        ys.max() - ys.min() + 1)
+    result = up.detect(left, right, keep_all=True)  # (a network fitted at 384 px need not find the pole at 1000)
+    assert result.to_json()["image_size"] == [left.shape[1], left.shape[0]]
+    assert result.candidates
+    for c in result.candidates:
+        x0, y0, x1, y1 = c.bbox
+        assert 0 <= x0 < x1 <= left.shape[1] and 0 <= y0 < y1 <= left.shape[0]
+
+
+def test_work_side_with_a_ranker_reports_boxes_at_the_image_size(demo, tmp_path):
+    pytest.importorskip("onnx")
+    left = cv2.imread(str(demo / "left.png"))
+    det = Detector.load(_with_metadata("photos", tmp_path / "photos-up.onnx", work_side=1000))
+    assert det.ranker is not None and det.work_side == 1000
+    result = det.detect(left, keep_all=True)
+    for c in result.candidates:
+        x0, y0, x1, y1 = c.bbox
+        assert 0 <= x0 < x1 <= left.shape[1] and 0 <= y0 < y1 <= left.shape[0]
+
+
+@pytest.mark.parametrize("bad", [0, -5, "big", 100000])
+def test_bad_work_side_metadata_is_one_clear_error(tmp_path, bad):
+    pytest.importorskip("onnx")
+    from polenet.errors import InputError
+
+    path = _with_metadata("stereo-fast", tmp_path / "bad.onnx", work_side=bad)
+    with pytest.raises(InputError, match="work_side"):
+        Detector.load(path)
