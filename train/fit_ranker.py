@@ -59,8 +59,9 @@ def photo_proposals(det, ranker: Ranker, item) -> tuple[dict, float, object, np.
     wl = white_level(img)
     outs, s = det.perceive([img], wl)
     o = outs[0]
+    extra = [e[0] for e in det.extra_scales([img], wl, outs, ranker)]
     p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], ranker,
-                       det.score_features, det.top_k, det.min_area)
+                       det.score_features, det.top_k, det.min_area, extra)
     gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4) * s
     return o, wl, p, gt
 
@@ -522,6 +523,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spatial", action="store_true",
                     help="the convolutional ranker keeps its last feature map's cells (flattened) instead of "
                          "averaging them (needs --patches, a multiple of 16)")
+    ap.add_argument("--scales", default="", help="also run the model at these fractions of its working size "
+                    "(e.g. 0.5) and add those proposals (ranker metadata scales)")
     ap.add_argument("--work-side", type=int, default=None, metavar="PX",
                     help="run the model with each image resized (up or down) to this longest side, fit the "
                          "ranker there and store the side in the file (metadata work_side), so that the "
@@ -535,9 +538,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cuts = tuple(float(t) for t in args.cuts.split(",") if t.strip())
         prob_cuts = tuple(float(t) for t in args.prob_cuts.split(",") if t.strip())
-        probe = Ranker(cuts, prob_cuts, 0.5, 0.5, feature_names(), args.patches, args.patch_context, args.regress)
+        scales = tuple(float(t) for t in args.scales.split(",") if t.strip())
+        probe = Ranker(cuts, prob_cuts, 0.5, 0.5, feature_names(), args.patches, args.patch_context, args.regress,
+                       scales)
     except ValueError as exc:
-        ap.error(f"--cuts / --prob-cuts / --patches: {exc}")
+        ap.error(f"--cuts / --prob-cuts / --patches / --scales: {exc}")
     if args.hidden < 1:
         ap.error(f"--hidden must be >= 1, got {args.hidden}")
     if args.ensemble < 1 or (args.ensemble > 1 and not args.patches):
@@ -571,7 +576,7 @@ def main(argv: list[str] | None = None) -> int:
                 a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(fits)} (seeds {args.seed}..)", None)
                 log.info("members' held-out AP50: %s", ", ".join(f"{f[3]:.3f}" for f in fits))
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
-                            args.patches, args.patch_context, args.regress)
+                            args.patches, args.patch_context, args.regress, scales)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
                 "photometric": args.photometric, "work_side": args.work_side}
@@ -586,7 +591,7 @@ def main(argv: list[str] | None = None) -> int:
                 it["rank"] = mlp_numpy(norm, st, it["features"].astype(np.float64)) if len(it["features"]) else np.zeros(0)
             best = _best_nms(held, f"epochs {ep}", best, ep)
         a, f1, thr, n_iou, ep = best
-        ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names())
+        ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(), scales=scales)
         info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"hidden": args.hidden}
         add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info, work_side=args.work_side)
     except InputError as exc:

@@ -19,7 +19,9 @@ from polenet.errors import InputError
 from polenet.imageio import as_bgr, white_level
 from polenet.runtime.depth_step import depth_step
 from polenet.runtime.exposure import Exposure
-from polenet.runtime.features import run_perception, score_segments
+from polenet.runtime.features import keep_segments, resample_labels, run_perception, score_segments
+
+_upsample_labels = resample_labels  # (its earlier name)
 from polenet.runtime.fusion import StereoFusion, candidate_features, verified
 from polenet.runtime.merge import merge_collinear
 from polenet.runtime.model import OnnxModel
@@ -57,26 +59,6 @@ class _Segments:
         """The segment's own box (its mask's extent), whatever :meth:`bbox` reports."""
         x, y, w, h = (int(v) for v in self.stats[i, :4])
         return [x, y, x + w, y + h]
-
-
-def _upsample_labels(labels: np.ndarray, stats: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Labels of the perception's size brought to the image's ``size`` = ``(w, h)`` by nearest
-    neighbour, with each segment's OpenCV stats ``[x, y, w, h, area]`` recomputed at that size. Each
-    segment is searched for only in its box scaled (with a pixel of margin): nearest-neighbour
-    resampling puts no pixel of a label outside it. Brought down (a working size above the image's),
-    a segment may lose every pixel: its stats are then all zero."""
-    w, h = size
-    sh, sw = labels.shape
-    big = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
-    fx, fy = w / sw, h / sh
-    out = np.zeros((len(stats), 5), np.int64)
-    for i, (x, y, bw, bh, _) in enumerate(np.asarray(stats, np.int64)):
-        x0, y0 = max(0, int(x * fx) - 1), max(0, int(y * fy) - 1)
-        x1, y1 = min(w, int(np.ceil((x + bw) * fx)) + 1), min(h, int(np.ceil((y + bh) * fy)) + 1)
-        crop = (big[y0:y1, x0:x1] == i + 1).astype(np.uint8)
-        bx, by, bw2, bh2 = cv2.boundingRect(crop)
-        out[i] = (bx + x0, by + y0, bw2, bh2, int(cv2.countNonZero(crop)))
-    return big, out
 
 
 def _stored(model: OnnxModel, key: str, parse):
@@ -217,15 +199,17 @@ class Detector:
         return self.model.metadata
 
     # ------------------------------------------------------------------ detection
-    def perceive(self, images: list[np.ndarray], wl: float) -> tuple[list[dict], float]:
+    def perceive(self, images: list[np.ndarray], wl: float, side: int | None = None) -> tuple[list[dict], float]:
         """The perception of images of one size (one batch through the model) at the model's working size,
         each image's segments merged (:func:`~polenet.runtime.merge.merge_collinear`): per image the dict
         of :func:`~polenet.runtime.features.run_perception` (with the working-size ``image``), and the
-        scale of the working size."""
+        scale of the working size. ``side``: this longest side instead of the model's working size."""
         h, w = images[0].shape[:2]
         gain = self.exposure.gain(images[0], wl) if self.exposure is not None else 1.0  # the left image's
         scale = 1.0
-        if self.work_side and max(h, w) != self.work_side:
+        if side is not None:
+            scale = side / max(h, w)
+        elif self.work_side and max(h, w) != self.work_side:
             scale = self.work_side / max(h, w)
         elif self.max_side and max(h, w) > self.max_side:
             scale = self.max_side / max(h, w)
@@ -243,6 +227,17 @@ class Detector:
                     o.get("pole_prob"))
         return outs, scale
 
+    def extra_scales(self, images: list[np.ndarray], wl: float, outs: list[dict], ranker: Ranker | None = None
+                     ) -> list[list[dict]]:
+        """The perception at each of the ranker's (``ranker``, default the detector's) extra ``scales`` of
+        the working size ``outs`` came at: per scale, per image, :meth:`perceive`'s dict, for the
+        ranker's proposals (empty without)."""
+        ranker = ranker if ranker is not None else self.ranker
+        if ranker is None or not ranker.scales:
+            return []
+        side = max(outs[0]["labels"].shape)
+        return [self.perceive(images, wl, side=max(16, int(round(f * side))))[0] for f in ranker.scales]
+
     def score_features(self, features: np.ndarray) -> np.ndarray:
         """The model's own classifier on segment features."""
         return score_segments(self.model, features)
@@ -251,13 +246,15 @@ class Detector:
         """Classified segments of images of one size (one batch through the model)."""
         h, w = images[0].shape[:2]
         outs, scale = self.perceive(images, wl)
+        extra = self.extra_scales(images, wl, outs)
         result = []
-        for o in outs:
+        for b, o in enumerate(outs):
             labels, stats, boxes = o["labels"], o["stats"], None
             if self.ranker is not None:
                 labels, stats, o["scores"], boxes = rank(self.model, self.ranker, labels, stats, o["scores"],
                                                          o["segment_mask"], o["pole_prob"], self.score_features,
-                                                         self.top_k, self.min_area, o["image"], wl)
+                                                         self.top_k, self.min_area, o["image"], wl,
+                                                         extra=[e[b] for e in extra])
             if scale != 1.0:
                 sh, sw = labels.shape
                 labels, stats = _upsample_labels(labels, stats, (w, h))
@@ -268,9 +265,8 @@ class Detector:
             scores = np.asarray(o["scores"], np.float64)
             gone = stats[:, 4] == 0  # (a working size above the image's: a thin segment may not survive the way back)
             if gone.any():
-                lut = np.zeros(len(stats) + 1, np.int32)
-                lut[1:][~gone] = np.arange(1, int((~gone).sum()) + 1, dtype=np.int32)
-                labels, stats, scores = lut[labels], stats[~gone], scores[~gone]
+                labels, stats = keep_segments(labels, stats, ~gone)
+                scores = scores[~gone]
                 boxes = None if boxes is None else boxes[~gone]
             result.append(_Segments(labels, stats, scores, boxes))
         return result

@@ -56,6 +56,34 @@ def label_top_k(mask: np.ndarray, top_k: int, min_area: int = 50) -> tuple[np.nd
     return lut[lab], stats[order + 1]
 
 
+def resample_labels(labels: np.ndarray, stats: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Labels of the perception's size brought to the image's ``size`` = ``(w, h)`` by nearest
+    neighbour, with each segment's OpenCV stats ``[x, y, w, h, area]`` recomputed at that size. Each
+    segment is searched for only in its box scaled (with a pixel of margin): nearest-neighbour
+    resampling puts no pixel of a label outside it. Brought down (a working size above the image's),
+    a segment may lose every pixel: its stats are then all zero."""
+    w, h = size
+    sh, sw = labels.shape
+    big = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+    fx, fy = w / sw, h / sh
+    out = np.zeros((len(stats), 5), np.int64)
+    for i, (x, y, bw, bh, _) in enumerate(np.asarray(stats, np.int64)):
+        x0, y0 = max(0, int(x * fx) - 1), max(0, int(y * fy) - 1)
+        x1, y1 = min(w, int(np.ceil((x + bw) * fx)) + 1), min(h, int(np.ceil((y + bh) * fy)) + 1)
+        crop = (big[y0:y1, x0:x1] == i + 1).astype(np.uint8)
+        bx, by, bw2, bh2 = cv2.boundingRect(crop)
+        out[i] = (bx + x0, by + y0, bw2, bh2, int(cv2.countNonZero(crop)))
+    return big, out
+
+
+def keep_segments(labels: np.ndarray, stats: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The segments where ``keep`` ``(n,)`` is true, renumbered ``1..m`` in their order."""
+    keep = np.asarray(keep, bool)
+    lut = np.zeros(len(stats) + 1, np.int32)
+    lut[1:][keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
+    return lut[labels], np.asarray(stats)[keep]
+
+
 def hu_features(m: dict, image_area: float) -> np.ndarray:
     """The 10 features of one segment from its ``cv2.moments`` dictionary (binary mask)."""
     hu = cv2.HuMoments(m).ravel()  # (7,)

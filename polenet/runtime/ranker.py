@@ -23,7 +23,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from polenet.runtime.features import FEATURE_NAMES, PIXEL_SCORE, label_top_k, segment_features
+from polenet.runtime.features import (FEATURE_NAMES, PIXEL_SCORE, keep_segments, label_top_k, resample_labels,
+                                      segment_features)
 
 __all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
            "ranker_scores", "rank", "refine_boxes", "box_deltas", "suppress"]
@@ -52,8 +53,14 @@ class Ranker:
     #: the branch also regresses each proposal's box (output ``ranker_boxes``, :func:`refine_boxes`): the
     #: reported box is the ranker's estimate of the pole's, which may reach beyond its visible segment
     regress: bool = False
+    #: the model also run at these fractions of its working size, those proposals brought to the working
+    #: size beside its own (:func:`make_proposals`' ``extra``): poles of other sizes resolved
+    scales: tuple[float, ...] = ()
 
     def __post_init__(self):
+        for f in self.scales:
+            if not (0.1 <= f <= 4.0) or abs(f - 1.0) < 1e-6:
+                raise ValueError(f"ranker scales must be in [0.1, 4] and not 1, got {f}")
         if not (self.patch_size == 0 or 16 <= self.patch_size <= 256) or not 0.0 <= self.patch_context <= 1.0:
             raise ValueError(f"ranker patch_size must be 0 or 16-256 and patch_context in [0, 1], got "
                              f"{self.patch_size}, {self.patch_context}")
@@ -74,7 +81,8 @@ class Ranker:
         d = json.loads(value) if isinstance(value, str) else dict(value)
         return cls(tuple(float(t) for t in d["cuts"]), tuple(float(t) for t in d["prob_cuts"]),
                    float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]), int(d.get("patch_size", 0)),
-                   float(d.get("patch_context", 0.15)), bool(d.get("regress", False)))
+                   float(d.get("patch_context", 0.15)), bool(d.get("regress", False)),
+                   tuple(float(f) for f in d.get("scales", ())))
 
     def to_json(self) -> str:
         d = {"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
@@ -82,6 +90,8 @@ class Ranker:
              "patch_size": self.patch_size, "patch_context": self.patch_context}
         if self.regress:  # (older files and runtimes: no key)
             d["regress"] = True
+        if self.scales:
+            d["scales"] = list(self.scales)
         return json.dumps(d)
 
 
@@ -109,20 +119,39 @@ def _logit(p: np.ndarray) -> np.ndarray:
 
 def make_proposals(labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, segment_mask: np.ndarray,
                    pole_prob: np.ndarray, ranker: Ranker, score_fn: Callable[[np.ndarray], np.ndarray],
-                   top_k: int, min_area: int) -> Proposals:
+                   top_k: int, min_area: int, extra: list[dict] = ()) -> Proposals:
     """The model's segments (``labels``, ``stats``, ``scores``) and the cut masks' components, described.
 
     ``score_fn`` is the model's classifier on its features (:func:`~polenet.runtime.features.score_segments`).
+    ``extra``: the model's outputs at other working sizes (dicts with ``labels``, ``stats``,
+    ``segment_mask``, ``pole_prob``; ``ranker.scales``): their segments and cut components, each labelled
+    at its own size (``min_area`` scaled by the area ratio) and brought to this size, join the proposals
+    as new ones (described and scored here, as the cut ones are).
     """
     prob = np.asarray(pole_prob, np.float32)
     h, w = labels.shape
     seg = np.asarray(segment_mask) > 0
     sets = [(labels, np.asarray(stats), np.asarray(scores, np.float64), 0.0, 0.0)]
-    for t, from_prob in [(t, 0.0) for t in ranker.cuts] + [(t, 1.0) for t in ranker.prob_cuts]:
+    levels = [(t, 0.0) for t in ranker.cuts] + [(t, 1.0) for t in ranker.prob_cuts]
+    for t, from_prob in levels:
         m = (prob > t) if from_prob else (seg & (prob > t))
         lab, st = label_top_k(m.astype(np.uint8), top_k, min_area)
         if len(st):
             sets.append((lab, st, None, t, from_prob))
+    for e in extra:
+        eprob, eseg = np.asarray(e["pole_prob"], np.float32), np.asarray(e["segment_mask"]) > 0
+        small = max(1, int(round(min_area * eprob.size / prob.size)))
+        found = [(e["labels"], np.asarray(e["stats"]), 0.0, 0.0)]
+        for t, from_prob in levels:
+            m = (eprob > t) if from_prob else (eseg & (eprob > t))
+            found.append((*label_top_k(m.astype(np.uint8), top_k, small), t, from_prob))
+        for lab, st, t, from_prob in found:
+            if not len(st):
+                continue
+            lab, st = resample_labels(lab, st, (w, h))
+            lab, st = keep_segments(lab, st, st[:, 4] >= max(1, min_area))
+            if len(st):
+                sets.append((lab, st, None, t, from_prob))
     feats_of = [segment_features(lab, len(st), st, prob)[0] for lab, st, *_ in sets]
     new = [k for k, (_, st, sc, *_) in enumerate(sets) if sc is None and len(st)]
     if new:  # the model's scores of every cut's proposals in one call
@@ -250,13 +279,15 @@ def refine_boxes(boxes: np.ndarray, deltas: np.ndarray, size: tuple[int, int]) -
 
 def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: np.ndarray,
          segment_mask: np.ndarray, pole_prob: np.ndarray, score_fn: Callable[[np.ndarray], np.ndarray],
-         top_k: int, min_area: int, image: np.ndarray | None = None, white_level: float = 255.0
-         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+         top_k: int, min_area: int, image: np.ndarray | None = None, white_level: float = 255.0,
+         extra: list[dict] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """One image's segments replaced by its ranked, suppressed and painted proposals (module doc):
     ``labels``, ``stats``, ``scores`` and, for a box-regressing ranker, each segment's refined box
     ``(n, 4)`` (else ``None``; suppression then runs on the refined boxes). ``image`` (at the labels'
-    size) and its ``white_level`` are needed by a convolutional ranker."""
-    props = make_proposals(labels, stats, scores, segment_mask, pole_prob, ranker, score_fn, top_k, min_area)
+    size) and its ``white_level`` are needed by a convolutional ranker; ``extra``: the model's outputs at
+    ``ranker.scales`` (:func:`make_proposals`)."""
+    props = make_proposals(labels, stats, scores, segment_mask, pole_prob, ranker, score_fn, top_k, min_area,
+                           extra)
     pt = None
     if ranker.patch_size:
         if image is None:

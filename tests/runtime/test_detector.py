@@ -360,3 +360,26 @@ def test_bad_work_side_metadata_is_one_clear_error(tmp_path, bad):
     path = _with_metadata("stereo-fast", tmp_path / "bad.onnx", work_side=bad)
     with pytest.raises(InputError, match="work_side"):
         Detector.load(path)
+
+
+def test_a_ranker_with_extra_scales_runs_and_adds_their_proposals(demo, tmp_path):
+    pytest.importorskip("onnx")
+    from polenet.runtime.ranker import Ranker, make_proposals
+
+    left = cv2.imread(str(demo / "left.png"))
+    plain = Detector.load("photos")
+    r = json.loads(plain.ranker.to_json())
+    r["scales"] = [0.5]
+    det = Detector.load(_with_metadata("photos", tmp_path / "photos-ms.onnx", ranker=json.dumps(r)))
+    assert det.ranker == Ranker.from_metadata(r)
+    outs, _ = det.perceive([left], 255.0)
+    extra = det.extra_scales([left], 255.0, outs)
+    assert len(extra) == 1 and max(extra[0][0]["labels"].shape) == round(0.5 * max(outs[0]["labels"].shape))
+    o = outs[0]
+    args = (o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], det.ranker,
+            det.score_features, det.top_k, det.min_area)
+    assert len(make_proposals(*args, [e[0] for e in extra]).boxes) > len(make_proposals(*args).boxes)
+    result = det.detect(left, keep_all=True)
+    for c in result.candidates:
+        x0, y0, x1, y1 = c.bbox
+        assert 0 <= x0 < x1 <= left.shape[1] and 0 <= y0 < y1 <= left.shape[0]

@@ -97,6 +97,34 @@ def test_proposals_add_the_tight_pole_of_a_leaking_segment():
     assert last["prob_only"] == 1 and last["cut"] == pytest.approx(0.5)
 
 
+def test_proposals_of_another_scale_join_at_the_working_size():
+    """A thin pole that the working size's probability misses but a second, larger scale sees: its
+    proposals come back to the working size, their boxes and masks scaled, described and scored there."""
+    h, w = 60, 40
+    prob = np.zeros((h, w), np.float32)          # the working size sees nothing
+    seg = np.zeros((h, w), np.uint8)
+    labels, stats = label_top_k(seg, 16, 10)
+    big_prob = np.zeros((2 * h, 2 * w), np.float32)
+    big_prob[20:100, 30:36] = 0.95               # the pole at twice the size: rows 10-50, columns 15-18 here
+    big_seg = (big_prob > 0.5).astype(np.uint8)
+    big_labels, big_stats = label_top_k(big_seg, 16, 40)
+    extra = {"labels": big_labels, "stats": big_stats, "segment_mask": big_seg, "pole_prob": big_prob}
+    r = _ranker(scales=(2.0,))
+    assert Ranker.from_metadata(r.to_json()).scales == (2.0,)
+    alone = make_proposals(labels, stats, np.zeros(0), seg, prob, r, lambda f: np.full(len(f), 0.3), 16, 10)
+    assert len(alone.boxes) == 0
+    p = make_proposals(labels, stats, np.zeros(0), seg, prob, r, lambda f: np.full(len(f), 0.3), 16, 10, [extra])
+    assert len(p.boxes) and all(b == [15, 10, 18, 50] for b in p.boxes.tolist())
+    for k, lab in zip(p.source, p.label):
+        m = p.label_images[k] == lab
+        assert p.label_images[k].shape == (h, w) and m.sum() == 3 * 40
+    assert np.allclose(p.own_scores, 0.3)        # scored by the model at the working size
+    f = dict(zip(feature_names(), p.features[0]))
+    assert f["log_height"] == pytest.approx(np.log(40 / h))
+    with pytest.raises(ValueError, match="scales"):
+        _ranker(scales=(1.0,))
+
+
 @pytest.fixture(scope="module")
 def ranked(tmp_path_factory) -> tuple[Path, dict, dict, Ranker]:
     """The shipped photos network with a ranker branch of known weights."""
@@ -218,6 +246,12 @@ def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["photos", "--data", str(tmp_path), "--out", str(out), "--photometric"])
     assert "--photometric needs --patches" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["photos", "--data", str(tmp_path), "--out", str(out), "--scales", "1.0"])
+    assert "scales must be in [0.1, 4] and not 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["photos", "--data", str(tmp_path), "--out", str(out), "--work-side", "5"])
+    assert "--work-side must be 16-8192" in capsys.readouterr().err
     assert not out.exists()  # nothing half-written
 
 
