@@ -15,7 +15,9 @@ of every proposal's mirrored patch); the variants then re-run only what follows 
   kept box is dropped (fragments of one pole).
 
 AP50 and F1 are the evaluation's (COCO-interpolated AP at box IoU 0.5, greedy matching per photo), on
-the reported (moved) boxes at the model's working size; ``base`` equals ``polenet evaluate``'s AP50.
+the reported (moved) boxes at the model's working size; ``base`` equals ``polenet evaluate``'s AP50 when
+that size is the photos' own (the detector rounds the boxes to the image's pixels: a file run at twice
+the photos' size gave 0.229 here and 0.222 there).
 
     python benchmarks/ranker_postprocess.py ../shared/data/poles-real/valid --model photos
 """
