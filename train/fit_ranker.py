@@ -151,7 +151,6 @@ def fit(items: list[dict], hidden: int, seed: int = 0) -> tuple[dict, dict]:
     import torch
 
     torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed + 1000)
     x, y, pw = _targets(items)
     mu, sd = x.mean(0), x.std(0) + 1e-6
     xt = torch.tensor((x - mu) / sd, dtype=torch.float32)

@@ -20,8 +20,6 @@ from polenet.imageio import as_bgr, white_level
 from polenet.runtime.depth_step import depth_step
 from polenet.runtime.exposure import Exposure
 from polenet.runtime.features import keep_segments, resample_labels, run_perception, score_segments
-
-_upsample_labels = resample_labels  # (its earlier name)
 from polenet.runtime.fusion import StereoFusion, candidate_features, verified
 from polenet.runtime.merge import merge_collinear
 from polenet.runtime.model import OnnxModel
@@ -257,7 +255,7 @@ class Detector:
                                                          extra=[e[b] for e in extra])
             if scale != 1.0:
                 sh, sw = labels.shape
-                labels, stats = _upsample_labels(labels, stats, (w, h))
+                labels, stats = resample_labels(labels, stats, (w, h))
                 if boxes is not None:
                     boxes = np.round(boxes * np.array([w / sw, h / sh] * 2)).astype(np.int64)
                     boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, w)

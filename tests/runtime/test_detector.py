@@ -241,14 +241,14 @@ def test_stereo_verification_admits_a_low_scoring_pole(demo):
 def test_upsampled_label_stats_equal_a_full_search(small, size):
     """The perception's labels brought to full size: each segment's stats, found in its scaled-up small
     box, equal OpenCV's over the whole upsampled image (integer and non-integer scales)."""
-    from polenet.runtime.detector import _upsample_labels
+    from polenet.runtime.features import resample_labels
     from polenet.runtime.features import label_top_k
 
     rng = np.random.default_rng(3)
     mask = (cv2.GaussianBlur(rng.random(small).astype(np.float32), (0, 0), 3) > 0.5).astype(np.uint8)
     labels, stats = label_top_k(mask, 16, 5)
     assert len(stats) >= 3
-    big, big_stats = _upsample_labels(labels, stats, size)
+    big, big_stats = resample_labels(labels, stats, size)
     assert big.shape == (size[1], size[0])
     for i in range(len(stats)):
         m = (big == i + 1).astype(np.uint8)
