@@ -17,7 +17,7 @@ import numpy as np
 from polenet import Detector
 from polenet.data.dataset import load_dataset
 from polenet.evaluate.matching import box_iou_matrix
-from polenet.runtime.ranker import patches, ranker_scores, refine_boxes, suppress
+from polenet.runtime.ranker import score_proposals, suppress
 from polenet.train.fit_ranker import photo_proposals
 
 
@@ -40,14 +40,9 @@ def main() -> None:
                 v += [0.0] * len(gt)
             continue
         own += list(box_iou_matrix(gt, p.boxes).max(1))
-        pt = patches(o["image"], wl, o["pole_prob"], p, r.patch_size, r.patch_context) if r.patch_size else None
+        s, boxes = score_proposals(det.model, r, p, o["pole_prob"], o["image"], wl)  # as rank() scores them
         if r.regress:
-            s, d = ranker_scores(det.model, p.features, pt, boxes=True)
-            h, w = o["labels"].shape
-            boxes = refine_boxes(p.boxes, d, (w, h))
             moved += list(box_iou_matrix(gt, boxes).max(1))
-        else:
-            s, boxes = ranker_scores(det.model, p.features, pt), p.boxes
         keep, *_, idx = suppress(p, s, boxes, r, det.min_area)  # as polenet.runtime.ranker.rank ends
         kept += list(box_iou_matrix(gt, boxes[keep]).max(1))
         painted += list(box_iou_matrix(gt, boxes[idx]).max(1)) if len(idx) else [0.0] * len(gt)

@@ -27,7 +27,7 @@ from polenet.runtime.features import (FEATURE_NAMES, PIXEL_SCORE, keep_segments,
                                       segment_features)
 
 __all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
-           "ranker_scores", "rank", "refine_boxes", "box_deltas", "suppress"]
+           "ranker_scores", "rank", "refine_boxes", "box_deltas", "score_proposals", "suppress"]
 
 #: a regressed box edge moves by at most this many of the proposal's width / height
 MAX_DELTA = 3.0
@@ -288,19 +288,26 @@ def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: n
     ``ranker.scales`` (:func:`make_proposals`)."""
     props = make_proposals(labels, stats, scores, segment_mask, pole_prob, ranker, score_fn, top_k, min_area,
                            extra)
+    s, boxes = score_proposals(model, ranker, props, pole_prob, image, white_level)
+    _, labels, stats, scores, index = suppress(props, s, boxes, ranker, min_area)
+    return labels, stats, scores, (boxes[index].astype(np.int64).reshape(-1, 4) if ranker.regress else None)
+
+
+def score_proposals(model, ranker: Ranker, props: Proposals, pole_prob: np.ndarray, image: np.ndarray | None = None,
+                    white_level: float = 255.0) -> tuple[np.ndarray, np.ndarray]:
+    """The ranker branch on one image's proposals: their scores ``(n,)`` and the boxes the detector reports
+    ``(n, 4)`` (a box-regressing ranker's moved ones, :func:`refine_boxes`, else the proposals' own).
+    ``image`` (at the proposals' size) and its ``white_level`` are needed by a convolutional ranker."""
     pt = None
     if ranker.patch_size:
         if image is None:
             raise ValueError("this ranker scores image patches: pass the image")
         pt = patches(image, white_level, pole_prob, props, ranker.patch_size, ranker.patch_context)
     if not ranker.regress:
-        s = ranker_scores(model, props.features, pt)
-        return (*suppress(props, s, props.boxes, ranker, min_area)[1:4], None)
+        return ranker_scores(model, props.features, pt), props.boxes
     s, d = ranker_scores(model, props.features, pt, boxes=True)
-    h, w = labels.shape
-    boxes = refine_boxes(props.boxes, d, (w, h))
-    _, labels, stats, scores, index = suppress(props, s, boxes, ranker, min_area)
-    return labels, stats, scores, boxes[index].astype(np.int64).reshape(-1, 4)
+    h, w = props.label_images[0].shape
+    return s, refine_boxes(props.boxes, d, (w, h))
 
 
 def suppress(props: Proposals, scores: np.ndarray, boxes: np.ndarray, ranker: Ranker, min_area: int
