@@ -102,6 +102,58 @@ def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | No
     return items
 
 
+CACHE_FORMAT = 1
+
+
+def _cache_key(model_sha256: str, datasets: list[str], ranker: Ranker, work_side: int | None) -> dict:
+    """What the collected proposals depend on: the model file, the data sets (resolved paths and their
+    annotation files' sizes and times), the ranker's proposal and patch settings and the working size."""
+    def stamp(path):
+        root = Path(path).resolve()
+        files = sorted(f for f in root.rglob("*") if f.suffix in (".json", ".txt", ".yaml") and f.is_file())
+        return [root.as_posix(), len(files), sum(f.stat().st_size for f in files),
+                max((f.stat().st_mtime_ns for f in files), default=0)]
+
+    return {"format": CACHE_FORMAT, "model": model_sha256, "data": [stamp(p) for p in datasets],
+            "cuts": list(ranker.cuts), "prob_cuts": list(ranker.prob_cuts), "patch_size": ranker.patch_size,
+            "patch_context": ranker.patch_context, "scales": list(ranker.scales), "work_side": work_side}
+
+
+def cached_collect(model: str, model_sha256: str, datasets: list[str], ranker: Ranker, work_side: int | None,
+                   cache: str | os.PathLike | None) -> list[dict]:
+    """:func:`collect`, kept in ``cache`` (a pickle this tool writes; read only where its key -- the model's
+    hash, the data, the proposal settings -- is this call's, collected again and rewritten otherwise). A
+    fit on the same proposals then skips the collection (the slow part at large working sizes). The
+    cache is derived data: an unreadable one is collected again, not an error."""
+    import pickle
+
+    from polenet.atomic import atomic_path
+
+    if cache is None:
+        return collect(model, datasets, ranker, work_side)
+    key = _cache_key(model_sha256, datasets, ranker, work_side)
+    path = Path(cache)
+    if path.is_file():
+        try:
+            with open(path, "rb") as fh:
+                stored = pickle.load(fh)
+            if stored.get("key") == key:
+                log.info("%s: %d images' proposals from the cache", path, len(stored["items"]))
+                return stored["items"]
+            log.info("%s: made for other proposals (model, data or settings): collecting again", path)
+        except Exception as exc:  # noqa: BLE001 - derived data: any failure to read it means collect again
+            log.warning("%s: unreadable cache (%s): collecting again", path, str(exc).splitlines()[0][:120]
+                        if str(exc) else type(exc).__name__)
+    elif path.exists():
+        raise InputError(path, "--cache must be a file, this is a folder")
+    items = collect(model, datasets, ranker, work_side)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            pickle.dump({"key": key, "items": items}, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    log.info("%s: %d images' proposals cached", path, len(items))
+    return items
+
+
 def average_precision(items: list[dict], key: str, nms_iou: float, boxes: str = "boxes") -> tuple[float, float, float]:
     """AP50 (COCO interpolation, the evaluation's greedy matching) of the scores ``key`` and the boxes
     ``boxes`` after suppression, and the best F1 with its threshold."""
@@ -531,6 +583,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--photometric", action="store_true",
                     help="the convolutional ranker's training patches get random gain, colour balance, offset "
                          "and gamma (needs --patches)")
+    ap.add_argument("--cache", default=None, metavar="FILE",
+                    help="keep the collected proposals and patches in FILE and reuse them when the model, the "
+                         "data and the proposal settings are the same (a local pickle: give it only files "
+                         "this tool wrote)")
     ap.add_argument("--ensemble", type=int, default=1, metavar="K",
                     help="fit K convolutional rankers (seeds seed..seed+K-1) and store their mean (needs --patches)")
     args = ap.parse_args(argv)
@@ -556,7 +612,7 @@ def main(argv: list[str] | None = None) -> int:
     from polenet.runtime.model import OnnxModel
     try:
         src = OnnxModel.load(args.model)
-        items = collect(args.model, args.data, probe, args.work_side)
+        items = cached_collect(args.model, src.sha256, args.data, probe, args.work_side, args.cache)
         hold = [int(hashlib.md5(it["group"].encode()).hexdigest(), 16) % 5 == 0 for it in items]
         fit_items = [it for it, h in zip(items, hold) if not h]
         held = [it for it, h in zip(items, hold) if h]

@@ -479,3 +479,40 @@ def test_a_spatial_patch_ranker_sees_where_in_the_patch_the_pole_is(ranked, tmp_
         net.head[0].weight[0, :64 * 4] = torch.linspace(-1, 1, 64 * 4)
         a = [float(net(torch.from_numpy(feats), torch.from_numpy(q))[0]) for q in (left, right)]
     assert abs(a[0] - a[1]) > 1e-3
+
+
+def test_collected_proposals_are_cached_and_collected_again_when_their_inputs_change(tmp_path, caplog):
+    """fit_ranker --cache: the real collection (shipped photos network, the YOLO fixture) is written once,
+    read back equal, and not used for other proposal settings, another model or a broken file."""
+    pytest.importorskip("torch")
+    import logging
+    import shutil
+
+    from polenet.train.fit_ranker import cached_collect
+
+    data = tmp_path / "yolo"
+    shutil.copytree(Path(__file__).parents[1] / "data" / "fixtures" / "yolo", data)
+    cache = tmp_path / "proposals.pkl"
+    sha = OnnxModel.load("photos").sha256
+    r = _ranker(patch_size=16)
+    caplog.set_level(logging.INFO, logger="polenet.train.fit_ranker")
+    first = cached_collect("photos", sha, [str(data)], r, None, cache)
+    assert cache.is_file() and "cached" in caplog.text
+    caplog.clear()
+    again = cached_collect("photos", sha, [str(data)], r, None, cache)
+    assert "from the cache" in caplog.text
+    assert len(again) == len(first) > 0
+    for a, b in zip(first, again):
+        assert a["group"] == b["group"]
+        np.testing.assert_array_equal(a["boxes"], b["boxes"])
+        np.testing.assert_array_equal(a["patches"], b["patches"])
+    for changed in [dict(r=_ranker(patch_size=16, prob_cuts=(0.3,))), dict(sha="0" * 64)]:
+        caplog.clear()
+        cached_collect("photos", changed.get("sha", sha), [str(data)], changed.get("r", r), None, cache)
+        assert "collecting again" in caplog.text
+    cache.write_bytes(b"not a pickle")
+    caplog.clear()
+    assert len(cached_collect("photos", sha, [str(data)], r, None, cache)) == len(first)
+    assert "unreadable cache" in caplog.text
+    with pytest.raises(InputError, match="a folder"):
+        cached_collect("photos", sha, [str(data)], r, None, tmp_path)
