@@ -319,7 +319,7 @@ def _photometric(pb, gen):
 
 
 def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: bool = False, spatial: bool = False,
-                photometric: bool = False) -> tuple[object, int, float, float, float]:
+                photometric: bool = False, iou_target: bool = False) -> tuple[object, int, float, float, float]:
     """Fit the convolutional ranker on ``items`` (mirror augmentation, Adam, batch 128); after every
     epoch of :data:`PATCH_EPOCHS` score ``held`` and keep the best state by its AP50 over
     :data:`NMS_IOUS`. Returns the net (at that state), its epochs, NMS IoU, AP50 and best-F1 threshold.
@@ -331,7 +331,13 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
     not clipped to the image here as the runtime clips it: clipped, session 18's fit scored held-out AP50
     0.264 but ``poles-real/valid`` 0.149 against 0.174, docs/training.md; not kept.)
 
-    With ``photometric`` each training patch's image channels are also jittered (:func:`_photometric`)."""
+    With ``photometric`` each training patch's image channels are also jittered (:func:`_photometric`).
+
+    With ``iou_target`` the score learns the box's IoU with its labelled pole (the moved box's where it
+    regresses; 0 where no pole overlaps) as a soft BCE target instead of whether that IoU is >= 0.5 (an
+    IoU-aware score, after Jiang et al. 2018's IoU-Net and Li et al. 2020's quality focal loss): of the
+    overlapping candidates of one pole the best placed scores highest, which is the one suppression
+    keeps. The positive class weight keeps the order (the optimum ``p`` rises with the IoU)."""
     import copy
 
     import torch
@@ -344,6 +350,7 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
     f = torch.tensor(x, dtype=torch.float32)
     p = torch.from_numpy(np.concatenate([it["patches"] for it in items]))
     yt = torch.from_numpy(y)
+    soft = torch.from_numpy(np.clip(np.concatenate([it["iou"] for it in items]), 0.0, 1.0).astype(np.float32))
     if regress:
         boxes = torch.tensor(np.concatenate([it["boxes"] for it in items]), dtype=torch.float32)
         gts = torch.tensor(np.concatenate([it["gt_box"] for it in items]), dtype=torch.float32)
@@ -363,14 +370,15 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
             if photometric:
                 pb = _photometric(pb, gen)
             out = net.outputs(f[idx], pb)
-            target = yt[idx]
+            target = soft[idx] if iou_target else yt[idx]
             loss = 0.0
             if regress:
                 d = torch.where(flip[:, None], _mirror(out[:, 1:]), out[:, 1:])  # back to the image's frame
                 b = boxes[idx]
                 wh = (b[:, 2:] - b[:, :2]).clamp(min=1.0).repeat(1, 2)
                 moved = b + d.detach().clamp(-MAX_DELTA, MAX_DELTA) * wh  # refine_boxes, unrounded, unclipped
-                target = (_box_iou_t(moved, gts[idx]) >= 0.5).to(torch.float32)
+                iou = _box_iou_t(moved, gts[idx]).clamp(0.0, 1.0)
+                target = iou if iou_target else (iou >= 0.5).to(torch.float32)
                 nr = near[idx]
                 if nr.any():
                     loss = torch.nn.functional.smooth_l1_loss(d[nr], dt[idx][nr], beta=0.1)
@@ -587,6 +595,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep the collected proposals and patches in FILE and reuse them when the model, the "
                          "data and the proposal settings are the same (a local pickle: give it only files "
                          "this tool wrote)")
+    ap.add_argument("--iou-target", action="store_true",
+                    help="the convolutional ranker's score learns each box's IoU with its pole (a soft target) "
+                         "instead of whether it is >= 0.5 (needs --patches)")
     ap.add_argument("--ensemble", type=int, default=1, metavar="K",
                     help="fit K convolutional rankers (seeds seed..seed+K-1) and store their mean (needs --patches)")
     args = ap.parse_args(argv)
@@ -606,6 +617,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--work-side must be 16-8192 pixels, got {args.work_side}")
     if args.photometric and not args.patches:
         ap.error("--photometric needs --patches")
+    if args.iou_target and not args.patches:
+        ap.error("--iou-target needs --patches")
     if args.spatial and (not args.patches or args.patches % 16):
         ap.error(f"--spatial needs --patches, a multiple of 16, got {args.patches}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -622,8 +635,8 @@ def main(argv: list[str] | None = None) -> int:
             it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
         base = average_precision(held, "own", 0.5)
         if args.patches:
-            fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial, args.photometric)
-                    for k in range(args.ensemble)]
+            fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial, args.photometric,
+                                args.iou_target) for k in range(args.ensemble)]
             net, ep, n_iou, a, f1, thr = fits[0]
             if len(fits) > 1:  # the members' mean, its NMS IoU and threshold chosen on the held-out fifth again
                 net, ep = ranker_ensemble([f[0] for f in fits]), [f[1] for f in fits]
@@ -634,7 +647,7 @@ def main(argv: list[str] | None = None) -> int:
                             args.patches, args.patch_context, args.regress, scales)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
-                "photometric": args.photometric, "work_side": args.work_side}
+                "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches), work_side=args.work_side)
             return _report(args, info, base, a, ranker, n_iou)

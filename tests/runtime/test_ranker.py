@@ -516,3 +516,37 @@ def test_collected_proposals_are_cached_and_collected_again_when_their_inputs_ch
     assert "unreadable cache" in caplog.text
     with pytest.raises(InputError, match="a folder"):
         cached_collect("photos", sha, [str(data)], r, None, tmp_path)
+
+
+def test_the_iou_target_fit_scores_the_better_placed_box_of_a_pole_higher():
+    """Every proposal here is a pole's box, placed at IoU 0.5-1 (told by feature 2); suppression keeps the
+    highest-scoring of overlapping boxes, so the score should follow the IoU. With ``iou_target`` it
+    does; the binary target (all of them >= 0.5) has nothing to order them by."""
+    torch = pytest.importorskip("torch")
+    from polenet.train.fit_ranker import fit_patches
+
+    rng = np.random.default_rng(0)
+
+    def item():
+        x = rng.normal(size=(40, len(feature_names()))).astype(np.float32)
+        iou = np.where(x[:, 4] > 0.5, 0.0, 0.5 + 0.5 / (1 + np.exp(-2 * x[:, 2])))  # a fifth overlap nothing
+        boxes = np.tile([10.0, 10.0, 30.0, 110.0], (40, 1))
+        return {"features": x, "iou": iou, "boxes": boxes, "gt_box": boxes.copy(), "gt": boxes[:1],
+                "size": (64, 128), "patches": rng.integers(0, 256, (40, 5, 16, 16)).astype(np.uint8)}
+
+    items, held = [item() for _ in range(60)], [item() for _ in range(4)]
+    x = np.concatenate([it["features"] for it in held])
+    iou = np.concatenate([it["iou"] for it in held])
+    pos = iou > 0
+    p = torch.from_numpy(np.concatenate([it["patches"] for it in held]))
+
+    def rank_corr(net):
+        with torch.no_grad():
+            s = net(torch.from_numpy(x), p).numpy()[pos]
+        a, b = np.argsort(np.argsort(s)), np.argsort(np.argsort(iou[pos]))
+        return float(np.corrcoef(a, b)[0, 1])
+
+    soft = fit_patches(items, held, seed=0, iou_target=True)[0]
+    hard = fit_patches(items, held, seed=0)[0]
+    rs, rh = rank_corr(soft), rank_corr(hard)
+    assert rs > 0.6 and rs > rh + 0.3, (rs, rh)
