@@ -146,6 +146,9 @@ def cached_collect(model: str, model_sha256: str, datasets: list[str], ranker: R
                         if str(exc) else type(exc).__name__)
     elif path.exists():
         raise InputError(path, "--cache must be a file, this is a folder")
+    parent = next((q for q in path.absolute().parents if q.exists()), None)
+    if parent is not None and not (parent.is_dir() and os.access(parent, os.W_OK)):
+        raise InputError(path, f"cannot write the cache here ({parent} is not a writable folder)")
     items = collect(model, datasets, ranker, work_side)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:

@@ -516,6 +516,8 @@ def test_collected_proposals_are_cached_and_collected_again_when_their_inputs_ch
     assert "unreadable cache" in caplog.text
     with pytest.raises(InputError, match="a folder"):
         cached_collect("photos", sha, [str(data)], r, None, tmp_path)
+    with pytest.raises(InputError, match="not a writable folder"):  # before the collection, not after it
+        cached_collect("photos", sha, [str(data)], r, None, cache / "under-a-file.pkl")
 
 
 def test_the_iou_target_fit_scores_the_better_placed_box_of_a_pole_higher():
