@@ -322,7 +322,8 @@ def _photometric(pb, gen):
 
 
 def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: bool = False, spatial: bool = False,
-                photometric: bool = False, iou_target: bool = False) -> tuple[object, int, float, float, float]:
+                photometric: bool = False, iou_target: bool = False, cosine: bool = False
+                ) -> tuple[object, int, float, float, float]:
     """Fit the convolutional ranker on ``items`` (mirror augmentation, Adam, batch 128); after every
     epoch of :data:`PATCH_EPOCHS` score ``held`` and keep the best state by its AP50 over
     :data:`NMS_IOUS`. Returns the net (at that state), its epochs, NMS IoU, AP50 and best-F1 threshold.
@@ -340,7 +341,11 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
     regresses; 0 where no pole overlaps) as a soft BCE target instead of whether that IoU is >= 0.5 (an
     IoU-aware score, after Jiang et al. 2018's IoU-Net and Li et al. 2020's quality focal loss): of the
     overlapping candidates of one pole the best placed scores highest, which is the one suppression
-    keeps. The positive class weight keeps the order (the optimum ``p`` rises with the IoU)."""
+    keeps. The positive class weight keeps the order (the optimum ``p`` rises with the IoU).
+
+    With ``cosine`` the learning rate falls from 3e-3 to 0 along a half cosine over the 10 epochs
+    (Loshchilov & Hutter 2017, one step per batch) instead of staying at 3e-3: the last epochs settle
+    instead of moving between states that the held-out fifth then chooses among by noise."""
     import copy
 
     import torch
@@ -360,6 +365,8 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
         dt = torch.tensor(box_deltas(boxes.numpy(), gts.numpy()), dtype=torch.float32)
         near = torch.from_numpy(np.concatenate([it["iou"] for it in items]) >= REGRESS_IOU)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3, weight_decay=1e-4)
+    steps = max(PATCH_EPOCHS) * ((len(yt) + 127) // 128)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps) if cosine else None
     pos_weight = torch.tensor(pw)
     best = None
     for ep in range(1, max(PATCH_EPOCHS) + 1):
@@ -390,6 +397,8 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
             opt.zero_grad()
             loss.backward()
             opt.step()
+            if sched is not None:
+                sched.step()
         if ep not in PATCH_EPOCHS:
             continue
         score_held(net.eval(), held)
@@ -601,6 +610,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iou-target", action="store_true",
                     help="the convolutional ranker's score learns each box's IoU with its pole (a soft target) "
                          "instead of whether it is >= 0.5 (needs --patches)")
+    ap.add_argument("--cosine", action="store_true",
+                    help="the convolutional ranker's learning rate decays to 0 along a half cosine over its "
+                         "epochs instead of staying constant (needs --patches)")
     ap.add_argument("--ensemble", type=int, default=1, metavar="K",
                     help="fit K convolutional rankers (seeds seed..seed+K-1) and store their mean (needs --patches)")
     args = ap.parse_args(argv)
@@ -622,6 +634,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--photometric needs --patches")
     if args.iou_target and not args.patches:
         ap.error("--iou-target needs --patches")
+    if args.cosine and not args.patches:
+        ap.error("--cosine needs --patches")
     if args.spatial and (not args.patches or args.patches % 16):
         ap.error(f"--spatial needs --patches, a multiple of 16, got {args.patches}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -639,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
         base = average_precision(held, "own", 0.5)
         if args.patches:
             fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial, args.photometric,
-                                args.iou_target) for k in range(args.ensemble)]
+                                args.iou_target, args.cosine) for k in range(args.ensemble)]
             net, ep, n_iou, a, f1, thr = fits[0]
             if len(fits) > 1:  # the members' mean, its NMS IoU and threshold chosen on the held-out fifth again
                 net, ep = ranker_ensemble([f[0] for f in fits]), [f[1] for f in fits]
@@ -650,7 +664,8 @@ def main(argv: list[str] | None = None) -> int:
                             args.patches, args.patch_context, args.regress, scales)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
-                "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target}
+                "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target,
+                "cosine": args.cosine}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches), work_side=args.work_side)
             return _report(args, info, base, a, ranker, n_iou)

@@ -246,6 +246,10 @@ def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["photos", "--data", str(tmp_path), "--out", str(out), "--photometric"])
     assert "--photometric needs --patches" in capsys.readouterr().err
+    for flag in ("--iou-target", "--cosine"):
+        with pytest.raises(SystemExit):
+            main(["photos", "--data", str(tmp_path), "--out", str(out), flag])
+        assert f"{flag} needs --patches" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["photos", "--data", str(tmp_path), "--out", str(out), "--scales", "1.0"])
     assert "scales must be in [0.1, 4] and not 1" in capsys.readouterr().err
@@ -548,7 +552,7 @@ def test_the_iou_target_fit_scores_the_better_placed_box_of_a_pole_higher():
         a, b = np.argsort(np.argsort(s)), np.argsort(np.argsort(iou[pos]))
         return float(np.corrcoef(a, b)[0, 1])
 
-    soft = fit_patches(items, held, seed=0, iou_target=True)[0]
+    soft = fit_patches(items, held, seed=0, iou_target=True, cosine=True)[0]  # (the decaying rate as well)
     hard = fit_patches(items, held, seed=0)[0]
     rs, rh = rank_corr(soft), rank_corr(hard)
     assert rs > 0.6 and rs > rh + 0.3, (rs, rh)
