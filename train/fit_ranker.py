@@ -358,12 +358,13 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
     f = torch.tensor(x, dtype=torch.float32)
     p = torch.from_numpy(np.concatenate([it["patches"] for it in items]))
     yt = torch.from_numpy(y)
-    soft = torch.from_numpy(np.clip(np.concatenate([it["iou"] for it in items]), 0.0, 1.0).astype(np.float32))
+    ious = np.concatenate([it["iou"] for it in items])
+    soft = torch.from_numpy(np.clip(ious, 0.0, 1.0).astype(np.float32)) if iou_target else None
     if regress:
         boxes = torch.tensor(np.concatenate([it["boxes"] for it in items]), dtype=torch.float32)
         gts = torch.tensor(np.concatenate([it["gt_box"] for it in items]), dtype=torch.float32)
         dt = torch.tensor(box_deltas(boxes.numpy(), gts.numpy()), dtype=torch.float32)
-        near = torch.from_numpy(np.concatenate([it["iou"] for it in items]) >= REGRESS_IOU)
+        near = torch.from_numpy(ious >= REGRESS_IOU)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3, weight_decay=1e-4)
     steps = max(PATCH_EPOCHS) * ((len(yt) + 127) // 128)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps) if cosine else None
@@ -630,12 +631,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--ensemble must be >= 1 and needs --patches, got {args.ensemble}")
     if args.work_side is not None and not 16 <= args.work_side <= 8192:
         ap.error(f"--work-side must be 16-8192 pixels, got {args.work_side}")
-    if args.photometric and not args.patches:
-        ap.error("--photometric needs --patches")
-    if args.iou_target and not args.patches:
-        ap.error("--iou-target needs --patches")
-    if args.cosine and not args.patches:
-        ap.error("--cosine needs --patches")
+    for flag, on in (("--photometric", args.photometric), ("--iou-target", args.iou_target), ("--cosine", args.cosine)):
+        if on and not args.patches:
+            ap.error(f"{flag} needs --patches")
     if args.spatial and (not args.patches or args.patches % 16):
         ap.error(f"--spatial needs --patches, a multiple of 16, got {args.patches}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

@@ -241,8 +241,7 @@ def test_stereo_verification_admits_a_low_scoring_pole(demo):
 def test_upsampled_label_stats_equal_a_full_search(small, size):
     """The perception's labels brought to full size: each segment's stats, found in its scaled-up small
     box, equal OpenCV's over the whole upsampled image (integer and non-integer scales)."""
-    from polenet.runtime.features import resample_labels
-    from polenet.runtime.features import label_top_k
+    from polenet.runtime.features import label_top_k, resample_labels
 
     rng = np.random.default_rng(3)
     mask = (cv2.GaussianBlur(rng.random(small).astype(np.float32), (0, 0), 3) > 0.5).astype(np.uint8)
