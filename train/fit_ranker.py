@@ -17,6 +17,9 @@ its features), fitted with mirror augmentation for up to 10 epochs, the epochs (
 on the held-out fifth as above; exported with torch's dynamo exporter and grafted onto the file (second
 optional input ``ranker_patches``).
 
+``--join A --join B ...``: instead of fitting, the convolutional rankers of files this tool wrote (on the
+same network, with the same proposal settings) joined as one ensemble (:func:`join`).
+
     python -m polenet.train.fit_ranker photos --data ../shared/data/poles-real/train --out photos-ranked.onnx [--patches 48]
 """
 from __future__ import annotations
@@ -102,17 +105,24 @@ def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | No
     return items
 
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 
 
 def _cache_key(model_sha256: str, datasets: list[str], ranker: Ranker, work_side: int | None) -> dict:
-    """What the collected proposals depend on: the model file, the data sets (resolved paths and their
-    annotation files' sizes and times), the ranker's proposal and patch settings and the working size."""
+    """What the collected proposals depend on: the model file, the data sets (a sha256
+    over every file's path in the set and its bytes: images and labels, not their times, so that a copy
+    or a restore of the same data keeps its cache), the ranker's proposal and patch settings and the
+    working size."""
     def stamp(path):
         root = Path(path).resolve()
-        files = sorted(f for f in root.rglob("*") if f.suffix in (".json", ".txt", ".yaml") and f.is_file())
-        return [root.as_posix(), len(files), sum(f.stat().st_size for f in files),
-                max((f.stat().st_mtime_ns for f in files), default=0)]
+        h = hashlib.sha256()
+        for f in sorted(f for f in root.rglob("*") if f.is_file()):
+            h.update(f.relative_to(root).as_posix().encode() + b"\0")
+            with open(f, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            h.update(b"\0")
+        return h.hexdigest()
 
     return {"format": CACHE_FORMAT, "model": model_sha256, "data": [stamp(p) for p in datasets],
             "cuts": list(ranker.cuts), "prob_cuts": list(ranker.prob_cuts), "patch_size": ranker.patch_size,
@@ -454,6 +464,66 @@ def ranker_ensemble(nets: list):
     return RankerEnsemble().eval()
 
 
+def patch_rankers_of(path: str) -> tuple[list, "Ranker", dict, int | None]:
+    """The convolutional ranker branch of a file this tool wrote, back as torch networks
+    (:func:`patch_ranker`, eval mode; an ensemble's members each), with the file's ``Ranker``, its
+    ``ranker_fit`` metadata and its ``work_side`` (for ``--join``). The exporter folded each batch norm
+    into its convolution, so the rebuilt batch norms are identities (weight 1, bias 0, mean 0, variance
+    1 - eps); the exporter's deduplication leaves one ``mean`` / ``std`` for equal members. An
+    ``InputError`` naming the file where it has no convolutional ranker."""
+    import onnx
+    import torch
+    from onnx import numpy_helper
+
+    try:
+        model = onnx.load(os.fspath(path))
+    except Exception as exc:  # noqa: BLE001 - onnx raises several kinds for a file that is not a model
+        raise InputError(path, f"not an ONNX model ({type(exc).__name__})") from None
+    meta = {p.key: p.value for p in model.metadata_props}
+    try:
+        ranker = Ranker.from_metadata(meta["ranker"])
+        fit_info = json.loads(meta.get("ranker_fit", "{}"))
+        work_side = json.loads(meta["work_side"]) if "work_side" in meta else None
+    except (KeyError, ValueError, TypeError) as exc:
+        raise InputError(path, f"no ranker this runtime reads in its metadata ({exc})") from None
+    w = {t.name[len("ranker/"):]: numpy_helper.to_array(t) for t in model.graph.initializer
+         if t.name.startswith("ranker/")}
+    prefixes = sorted({k[:-len("cnn.0.weight")] for k in w if re.fullmatch(r"(members\.\d+\.)?cnn\.0\.weight", k)},
+                      key=lambda q: int(q.split(".")[1]) if q else -1)
+    if not ranker.patch_size or not prefixes:
+        raise InputError(path, "its ranker is not a convolutional one (fit_ranker --patches)")
+    nets = []
+    for q in prefixes:
+        mean = w.get(f"{q}mean", w.get("members.0.mean", w.get("mean")))
+        std = w.get(f"{q}std", w.get("members.0.std", w.get("std")))
+        head0, head2 = w.get(f"{q}head.0.weight"), w.get(f"{q}head.2.weight")
+        if mean is None or std is None or head0 is None or head2 is None:
+            raise InputError(path, f"its ranker branch lacks the weights of member {q or 'cnn'!r}")
+        r = len(mean)
+        spatial = ranker.patch_size if head0.shape[1] != 64 + r else 0
+        net = patch_ranker(r, mean, std, regress=head2.shape[0] == 5, spatial=spatial)
+        state = net.state_dict()
+        try:
+            for k in state:
+                if k in ("mean", "std"):
+                    continue
+                mod, name = k.rsplit(".", 1)
+                if f"{q}{k}" in w:
+                    state[k] = torch.from_numpy(w[f"{q}{k}"].copy()).to(state[k].dtype)
+                elif isinstance(bn := net.get_submodule(mod), torch.nn.BatchNorm2d):  # folded: an identity
+                    if name in ("weight", "running_var"):
+                        state[k] = torch.full_like(state[k], 1.0 - bn.eps if name == "running_var" else 1.0)
+                    elif name in ("bias", "running_mean"):
+                        state[k] = torch.zeros_like(state[k])
+                else:
+                    raise RuntimeError(f"no {q}{k}")
+            net.load_state_dict(state)
+        except RuntimeError as exc:
+            raise InputError(path, f"its ranker branch is not this tool's network ({exc})") from None
+        nets.append(net.eval())
+    return nets, ranker, fit_info, work_side
+
+
 def patch_branch_proto(net, n_features: int, size: int):
     """The convolutional ranker as an ONNX model (inputs ``ranker_features``, ``ranker_patches``, output
     ``ranker_scores``, and ``ranker_boxes`` for a box-regressing one; the dynamo exporter, opset 18, the
@@ -616,7 +686,21 @@ def main(argv: list[str] | None = None) -> int:
                          "epochs instead of staying constant (needs --patches)")
     ap.add_argument("--ensemble", type=int, default=1, metavar="K",
                     help="fit K convolutional rankers (seeds seed..seed+K-1) and store their mean (needs --patches)")
+    ap.add_argument("--join", action="append", default=[], metavar="FILE",
+                    help="instead of fitting, join the convolutional rankers of these files (repeat it, two or "
+                         "more; each fitted by this tool on MODEL with the same proposal and patch settings and "
+                         "working size, which are read from them) as one ensemble: their mean score and box "
+                         "moves, its NMS IoU and threshold chosen on the held-out fifth again")
     args = ap.parse_args(argv)
+    fitting = [f for f, on in (("--patches", args.patches), ("--regress", args.regress), ("--spatial", args.spatial),
+                               ("--scales", args.scales), ("--work-side", args.work_side),
+                               ("--ensemble", args.ensemble != 1), ("--photometric", args.photometric),
+                               ("--iou-target", args.iou_target), ("--cosine", args.cosine),
+                               ("--cuts", args.cuts != ap.get_default("cuts")),
+                               ("--prob-cuts", args.prob_cuts != ap.get_default("prob_cuts"))) if on]
+    if args.join and (len(args.join) < 2 or fitting):
+        ap.error("--join takes two or more files and reads the ranker's settings from them"
+                 + (f"; without {', '.join(fitting)}" if fitting else f", got {len(args.join)}"))
     try:
         cuts = tuple(float(t) for t in args.cuts.split(",") if t.strip())
         prob_cuts = tuple(float(t) for t in args.prob_cuts.split(",") if t.strip())
@@ -640,15 +724,10 @@ def main(argv: list[str] | None = None) -> int:
     from polenet.runtime.model import OnnxModel
     try:
         src = OnnxModel.load(args.model)
+        if args.join:
+            return join(args, src)
         items = cached_collect(args.model, src.sha256, args.data, probe, args.work_side, args.cache)
-        hold = [int(hashlib.md5(it["group"].encode()).hexdigest(), 16) % 5 == 0 for it in items]
-        fit_items = [it for it, h in zip(items, hold) if not h]
-        held = [it for it, h in zip(items, hold) if h]
-        if not held or not fit_items:
-            raise InputError(args.data[0], f"too few labelled images to split ({len(items)})")
-        for it in held:
-            it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
-        base = average_precision(held, "own", 0.5)
+        fit_items, held, base = _split(items, args.data[0])
         if args.patches:
             fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial, args.photometric,
                                 args.iou_target, args.cosine) for k in range(args.ensemble)]
@@ -681,6 +760,54 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"polenet fit_ranker: {exc}")
         return 2
+    return _report(args, info, base, a, ranker, n_iou)
+
+
+def _split(items: list[dict], data: str) -> tuple[list[dict], list[dict], tuple]:
+    """Four fifths to fit on and the held-out fifth (by the image's group, so a photo's ``.rf.`` copies
+    stay together), and the held-out AP50 of the model's own score (each held item's ``own``)."""
+    hold = [int(hashlib.md5(it["group"].encode()).hexdigest(), 16) % 5 == 0 for it in items]
+    fit_items = [it for it, h in zip(items, hold) if not h]
+    held = [it for it, h in zip(items, hold) if h]
+    if not held or not fit_items:
+        raise InputError(data, f"too few labelled images to split ({len(items)})")
+    for it in held:
+        it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
+    return fit_items, held, average_precision(held, "own", 0.5)
+
+
+def join(args, src) -> int:
+    """``--join``: the convolutional rankers of ``args.join``'s files as one ensemble on ``src``'s network
+    (:func:`ranker_ensemble` of every member, an ensemble file's members each), its NMS IoU and threshold
+    chosen on the held-out fifth of ``args.data`` (collected with the files' own proposal settings and
+    working size, ``args.cache`` as for a fit); written to ``args.out`` like a fit."""
+    import dataclasses
+
+    nets, infos, probe, work_side = [], [], None, None
+    for f in args.join:
+        got, rk, info, ws = patch_rankers_of(f)
+        if info.get("source_sha256") != src.sha256:
+            raise InputError(f, f"its ranker was fitted on another network than {args.model}'s")
+        rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5)
+        if probe is not None and (rk, ws) != (probe, work_side):
+            raise InputError(f, f"its proposal or patch settings or working size differ from {args.join[0]}'s")
+        probe, work_side = rk, ws
+        nets += got
+        infos.append(info)
+    items = cached_collect(args.model, src.sha256, args.data, probe, work_side, args.cache)
+    fit_items, held, base = _split(items, args.data[0])
+    net = ranker_ensemble(nets)
+    score_held(net, held)
+    a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(nets)} joined", None)
+    ranker = dataclasses.replace(probe, nms_iou=n_iou, threshold=float(np.clip(thr, 0.01, 0.99)))
+    info = {"data": args.data, "images": len(items), "held_out_images": len(held), "joined": list(args.join),
+            "ensemble": len(nets), "members": [{k: i.get(k) for k in ("seed", "epochs", "held_out_ap50")}
+                                               for i in infos],
+            "held_out_ap50": round(a, 4), "held_out_f1": round(f1, 4),
+            "held_out_ap50_model_score": round(base[0], 4), "source_sha256": src.sha256,
+            "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side}
+    add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
+               sub=patch_branch_proto(net, len(feature_names()), probe.patch_size), work_side=work_side)
     return _report(args, info, base, a, ranker, n_iou)
 
 

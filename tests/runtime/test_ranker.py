@@ -510,9 +510,17 @@ def test_collected_proposals_are_cached_and_collected_again_when_their_inputs_ch
         assert a["group"] == b["group"]
         np.testing.assert_array_equal(a["boxes"], b["boxes"])
         np.testing.assert_array_equal(a["patches"], b["patches"])
-    for changed in [dict(r=_ranker(patch_size=16, prob_cuts=(0.3,))), dict(sha="0" * 64)]:
+    copy = tmp_path / "elsewhere" / "yolo"  # the same files copied (new times, another place): the same key
+    shutil.copytree(data, copy, copy_function=shutil.copy)
+    caplog.clear()
+    cached_collect("photos", sha, [str(copy)], r, None, cache)
+    assert "from the cache" in caplog.text
+    lab = next((copy / "labels").glob("*.txt"))
+    lab.write_text(lab.read_text() + "0 0.5 0.5 0.1 0.2\n")  # one label's bytes changed
+    r2 = _ranker(patch_size=16, prob_cuts=(0.3,))
+    for args in [(sha, r), (sha, r2), ("0" * 64, r2)]:  # each differs from the one before in one thing
         caplog.clear()
-        cached_collect("photos", changed.get("sha", sha), [str(data)], changed.get("r", r), None, cache)
+        cached_collect("photos", args[0], [str(copy)], args[1], None, cache)
         assert "collecting again" in caplog.text
     cache.write_bytes(b"not a pickle")
     caplog.clear()
@@ -556,3 +564,78 @@ def test_the_iou_target_fit_scores_the_better_placed_box_of_a_pole_higher():
     hard = fit_patches(items, held, seed=0)[0]
     rs, rh = rank_corr(soft), rank_corr(hard)
     assert rs > 0.6 and rs > rh + 0.3, (rs, rh)
+
+
+def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(tmp_path, capsys):
+    """``fit_ranker --join A --join B``: the convolutional rankers of two files (rebuilt from their branches
+    by ``patch_rankers_of``, the folded batch norms included) become one branch that equals their mean in
+    onnxruntime, collected and chosen on the real YOLO fixture with the shipped photos network; a file
+    fitted on another network, with other proposal settings or without a patch ranker is one clear line,
+    and --join with fitting flags or one file is refused."""
+    torch = pytest.importorskip("torch")
+    import shutil
+
+    from polenet.runtime.ranker import ranker_scores
+    from polenet.train.fit_ranker import add_branch, main, patch_branch_proto, patch_ranker, patch_rankers_of
+
+    data = tmp_path / "yolo"
+    shutil.copytree(Path(__file__).parents[1] / "data" / "fixtures" / "yolo", data)
+    shutil.copy(data / "images" / "street_02.png", data / "images" / "b.png")  # a photo the split holds out
+    shutil.copy(data / "labels" / "street_02.txt", data / "labels" / "b.txt")
+    src = OnnxModel.load("photos")
+    r = len(feature_names())
+    rng = np.random.default_rng(5)
+    torch.manual_seed(0)
+    files, nets = [], []
+    for k, spatial in enumerate((0, 16)):
+        net = patch_ranker(r, rng.normal(size=r), rng.uniform(0.5, 2, r), regress=True, spatial=spatial)
+        with torch.no_grad():  # batch norms that are not identities, members whose boxes disagree
+            for m in net.cnn:
+                if isinstance(m, torch.nn.BatchNorm2d):
+                    m.running_mean.uniform_(-0.2, 0.2)
+                    m.running_var.uniform_(0.5, 2.0)
+                    m.weight.uniform_(0.5, 1.5)
+            net.head[2].bias[1:] = torch.tensor([0.1 * k, -0.2 * k, 0.0, 0.1])
+        nets.append(net.eval())
+        files.append(tmp_path / f"member{k}.onnx")
+        add_branch(Path(src.path), files[-1], None, None, _ranker(patch_size=16, regress=True), {"source_sha256": src.sha256, "seed": k},
+                   sub=patch_branch_proto(net, r, 16))
+    x = rng.normal(size=(6, r)).astype(np.float32)
+    p = rng.integers(0, 256, (6, 5, 16, 16)).astype(np.uint8)
+    with torch.no_grad():
+        each = [n(torch.from_numpy(x), torch.from_numpy(p)) for n in nets]
+        back = patch_rankers_of(files[1])[0][0](torch.from_numpy(x), torch.from_numpy(p))
+    np.testing.assert_allclose(back[0].numpy(), each[1][0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(back[1].numpy(), each[1][1].numpy(), atol=1e-5)
+
+    out = tmp_path / "joined.onnx"
+    base = ["photos", "--data", str(data), "--out", str(out)]
+    assert main(base + ["--join", str(files[0]), "--join", str(files[1])]) == 0
+    model = OnnxModel.load(str(out))
+    s, d = ranker_scores(model, x, p, boxes=True)
+    np.testing.assert_allclose(s, (each[0][0].numpy() + each[1][0].numpy()) / 2, atol=1e-5)
+    np.testing.assert_allclose(d, (each[0][1].numpy() + each[1][1].numpy()) / 2, atol=1e-5)
+    fit = model.metadata["ranker_fit"]
+    assert fit["ensemble"] == 2 and fit["joined"] == [str(f) for f in files] and [m["seed"] for m in fit["members"]] == [0, 1]
+    got = Ranker.from_metadata(model.metadata["ranker"])
+    assert (got.patch_size, got.regress, got.prob_cuts) == (16, True, (0.5,))
+    assert len(patch_rankers_of(out)[0]) == 2  # a joined file is itself a member of a later join
+
+    capsys.readouterr()
+    out.unlink()
+    other = tmp_path / "other.onnx"
+    add_branch(Path(src.path), other, None, None, _ranker(patch_size=16, regress=True), {"source_sha256": "0" * 64},
+               sub=patch_branch_proto(nets[0], r, 16))
+    cuts = tmp_path / "cuts.onnx"
+    add_branch(Path(src.path), cuts, None, None, _ranker(patch_size=16, regress=True, prob_cuts=(0.3,)),
+               {"source_sha256": src.sha256}, sub=patch_branch_proto(nets[0], r, 16))
+    for bad, says in ((other, "fitted on another network"), (cuts, "settings or working size differ"),
+                      (tmp_path / "none.onnx", "none.onnx"), (Path(OnnxModel.load("hand-tuned").path), "no ranker")):
+        assert main(base + ["--join", str(files[0]), "--join", str(bad)]) == 2
+        line = capsys.readouterr().out.strip()
+        assert says in line and "\n" not in line
+    for extra in (["--join", str(files[0])], ["--join", str(files[0]), "--join", str(files[1]), "--patches", "16"]):
+        with pytest.raises(SystemExit):
+            main(base + extra)
+        assert "--join takes two or more files" in capsys.readouterr().err
+    assert not out.exists()
