@@ -598,8 +598,8 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
             net.head[2].bias[1:] = torch.tensor([0.1 * k, -0.2 * k, 0.0, 0.1])
         nets.append(net.eval())
         files.append(tmp_path / f"member{k}.onnx")
-        add_branch(Path(src.path), files[-1], None, None, _ranker(patch_size=16, regress=True), {"source_sha256": src.sha256, "seed": k},
-                   sub=patch_branch_proto(net, r, 16))
+        add_branch(Path(src.path), files[-1], None, None, _ranker(patch_size=16, regress=True),
+                   {"source_sha256": src.sha256, "seed": k}, sub=patch_branch_proto(net, r, 16))
     x = rng.normal(size=(6, r)).astype(np.float32)
     p = rng.integers(0, 256, (6, 5, 16, 16)).astype(np.uint8)
     with torch.no_grad():
@@ -616,7 +616,8 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
     np.testing.assert_allclose(s, (each[0][0].numpy() + each[1][0].numpy()) / 2, atol=1e-5)
     np.testing.assert_allclose(d, (each[0][1].numpy() + each[1][1].numpy()) / 2, atol=1e-5)
     fit = model.metadata["ranker_fit"]
-    assert fit["ensemble"] == 2 and fit["joined"] == [str(f) for f in files] and [m["seed"] for m in fit["members"]] == [0, 1]
+    assert fit["ensemble"] == 2 and fit["joined"] == [str(f) for f in files]
+    assert [m["seed"] for m in fit["members"]] == [0, 1]
     got = Ranker.from_metadata(model.metadata["ranker"])
     assert (got.patch_size, got.regress, got.prob_cuts) == (16, True, (0.5,))
     assert len(patch_rankers_of(out)[0]) == 2  # a joined file is itself a member of a later join
