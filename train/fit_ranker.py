@@ -795,7 +795,7 @@ def join(args, src) -> int:
         nets += got
         infos.append(info)
     items = cached_collect(args.model, src.sha256, args.data, probe, work_side, args.cache)
-    fit_items, held, base = _split(items, args.data[0])
+    _, held, base = _split(items, args.data[0])
     net = ranker_ensemble(nets)
     score_held(net, held)
     a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(nets)} joined", None)
