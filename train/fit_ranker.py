@@ -795,17 +795,16 @@ def join(args, src) -> int:
         nets += got
         infos.append(info)
     items = cached_collect(args.model, src.sha256, args.data, probe, work_side, args.cache)
-    _, held, base = _split(items, args.data[0])
+    fit_items, held, base = _split(items, args.data[0])
     net = ranker_ensemble(nets)
     score_held(net, held)
     a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(nets)} joined", None)
     ranker = dataclasses.replace(probe, nms_iou=n_iou, threshold=float(np.clip(thr, 0.01, 0.99)))
-    info = {"data": args.data, "images": len(items), "held_out_images": len(held), "joined": list(args.join),
-            "ensemble": len(nets), "members": [{k: i.get(k) for k in ("seed", "epochs", "held_out_ap50")}
-                                               for i in infos],
-            "held_out_ap50": round(a, 4), "held_out_f1": round(f1, 4),
-            "held_out_ap50_model_score": round(base[0], 4), "source_sha256": src.sha256,
-            "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side}
+    info = _info(args, items, held, fit_items, [i.get("epochs") for i in infos], a, f1, base, src) | {
+        "joined": list(args.join), "ensemble": len(nets),
+        "members": [{k: i.get(k) for k in ("seed", "epochs", "held_out_ap50")} for i in infos],
+        "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side}
+    del info["seed"]  # the members' own, above: this command fitted nothing
     add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                sub=patch_branch_proto(net, len(feature_names()), probe.patch_size), work_side=work_side)
     return _report(args, info, base, a, ranker, n_iou)
