@@ -18,7 +18,9 @@ on the held-out fifth as above; exported with torch's dynamo exporter and grafte
 optional input ``ranker_patches``).
 
 ``--join A --join B ...``: instead of fitting, the convolutional rankers of files this tool wrote (on the
-same network, with the same proposal settings) joined as one ensemble (:func:`join`).
+same network, with the same proposal settings) joined as one ensemble (:func:`join`). ``--mirror`` (with
+``--patches`` or ``--join``; one file then suffices): every patch is also scored mirrored left-right and
+the two views averaged (:func:`ranker_ensemble`).
 
     python -m polenet.train.fit_ranker photos --data ../shared/data/poles-real/train --out photos-ranked.onnx [--patches 48]
 """
@@ -440,9 +442,11 @@ def score_held(net, held: list[dict]) -> None:
                 it["rank"], it["rank_boxes"] = o.numpy().astype(np.float64), it["boxes"]
 
 
-def ranker_ensemble(nets: list):
+def ranker_ensemble(nets: list, mirror: bool = False):
     """Convolutional rankers (:func:`patch_ranker`, all regressing or none) as one: the mean of their
-    scores and, where they regress, of their box deltas. Exported as one branch like a single ranker."""
+    scores and, where they regress, of their box deltas. With ``mirror`` each member also sees every
+    patch mirrored left-right (as its training's augmentation showed it), and that view's score and box
+    deltas (mirrored back, :func:`_mirror`) join the mean. Exported as one branch like a single ranker."""
     import torch
 
     regress = {bool(getattr(n, "regress", False)) for n in nets}
@@ -454,12 +458,22 @@ def ranker_ensemble(nets: list):
             super().__init__()
             self.members = torch.nn.ModuleList(nets)
             self.regress = regress.pop()
+            self.mirror = bool(mirror)
 
         def forward(self, features, patches):
+            if self.mirror:  # one batch of both views: the patches, then the same patches mirrored
+                features, patches = torch.cat([features, features], 0), torch.cat([patches, patches.flip(3)], 0)
             outs = [m(features, patches) for m in self.members]
             if self.regress:
-                return (torch.stack([o[0] for o in outs]).mean(0), torch.stack([o[1] for o in outs]).mean(0))
-            return torch.stack(outs).mean(0)
+                score, deltas = torch.stack([o[0] for o in outs]).mean(0), torch.stack([o[1] for o in outs]).mean(0)
+            else:
+                score, deltas = torch.stack(outs).mean(0), None
+            if self.mirror:
+                score = score.reshape(2, -1).mean(0)
+                if deltas is not None:
+                    d = deltas.reshape(2, -1, 4)
+                    deltas = (d[0] + _mirror(d[1])) * 0.5
+            return (score, deltas) if self.regress else score
 
     return RankerEnsemble().eval()
 
@@ -691,6 +705,10 @@ def main(argv: list[str] | None = None) -> int:
                          "more; each fitted by this tool on MODEL with the same proposal and patch settings and "
                          "working size, which are read from them) as one ensemble: their mean score and box "
                          "moves, its NMS IoU and threshold chosen on the held-out fifth again")
+    ap.add_argument("--mirror", action="store_true",
+                    help="the convolutional ranker also scores every patch mirrored left-right and reports the "
+                         "mean of both views (score and box moves; twice the ranker's work at run time); with "
+                         "--patches or --join (then one file is enough)")
     args = ap.parse_args(argv)
     fitting = [f for f, on in (("--patches", args.patches), ("--regress", args.regress), ("--spatial", args.spatial),
                                ("--scales", args.scales), ("--work-side", args.work_side),
@@ -698,9 +716,11 @@ def main(argv: list[str] | None = None) -> int:
                                ("--iou-target", args.iou_target), ("--cosine", args.cosine),
                                ("--cuts", args.cuts != ap.get_default("cuts")),
                                ("--prob-cuts", args.prob_cuts != ap.get_default("prob_cuts"))) if on]
-    if args.join and (len(args.join) < 2 or fitting):
-        ap.error("--join takes two or more files and reads the ranker's settings from them"
+    if args.join and (len(args.join) < 2 - args.mirror or fitting):
+        ap.error("--join takes two or more files (one with --mirror) and reads the ranker's settings from them"
                  + (f"; without {', '.join(fitting)}" if fitting else f", got {len(args.join)}"))
+    if args.mirror and not (args.patches or args.join):
+        ap.error("--mirror needs --patches or --join")
     try:
         cuts = tuple(float(t) for t in args.cuts.split(",") if t.strip())
         prob_cuts = tuple(float(t) for t in args.prob_cuts.split(",") if t.strip())
@@ -732,17 +752,18 @@ def main(argv: list[str] | None = None) -> int:
             fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial, args.photometric,
                                 args.iou_target, args.cosine) for k in range(args.ensemble)]
             net, ep, n_iou, a, f1, thr = fits[0]
-            if len(fits) > 1:  # the members' mean, its NMS IoU and threshold chosen on the held-out fifth again
-                net, ep = ranker_ensemble([f[0] for f in fits]), [f[1] for f in fits]
+            if len(fits) > 1 or args.mirror:  # the members' mean, its NMS IoU and threshold chosen again
+                net, ep = ranker_ensemble([f[0] for f in fits], args.mirror), [f[1] for f in fits]
                 score_held(net, held)
-                a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(fits)} (seeds {args.seed}..)", None)
+                a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(fits)} (seeds {args.seed}..)"
+                                              + (", mirrored views" if args.mirror else ""), None)
                 log.info("members' held-out AP50: %s", ", ".join(f"{f[3]:.3f}" for f in fits))
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
                             args.patches, args.patch_context, args.regress, scales)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
                 "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target,
-                "cosine": args.cosine}
+                "cosine": args.cosine, "mirror": args.mirror}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches), work_side=args.work_side)
             return _report(args, info, base, a, ranker, n_iou)
@@ -796,12 +817,13 @@ def join(args, src) -> int:
         infos.append(info)
     items = cached_collect(args.model, src.sha256, args.data, probe, work_side, args.cache)
     fit_items, held, base = _split(items, args.data[0])
-    net = ranker_ensemble(nets)
+    net = ranker_ensemble(nets, args.mirror)
     score_held(net, held)
-    a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(nets)} joined", None)
+    a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(nets)} joined" + (", mirrored views" if args.mirror else ""),
+                                  None)
     ranker = dataclasses.replace(probe, nms_iou=n_iou, threshold=float(np.clip(thr, 0.01, 0.99)))
     info = _info(args, items, held, fit_items, [i.get("epochs") for i in infos], a, f1, base, src) | {
-        "joined": list(args.join), "ensemble": len(nets),
+        "joined": list(args.join), "ensemble": len(nets), "mirror": args.mirror,
         "members": [{k: i.get(k) for k in ("seed", "epochs", "held_out_ap50")} for i in infos],
         "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side}
     del info["seed"]  # the members' own, above: this command fitted nothing

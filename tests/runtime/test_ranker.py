@@ -251,6 +251,9 @@ def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
             main(["photos", "--data", str(tmp_path), "--out", str(out), flag])
         assert f"{flag} needs --patches" in capsys.readouterr().err
     with pytest.raises(SystemExit):
+        main(["photos", "--data", str(tmp_path), "--out", str(out), "--mirror"])
+    assert "--mirror needs --patches or --join" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
         main(["photos", "--data", str(tmp_path), "--out", str(out), "--scales", "1.0"])
     assert "scales must be in [0.1, 4] and not 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
@@ -453,6 +456,44 @@ def test_an_ensemble_of_regressing_rankers_exports_as_their_mean(ranked, tmp_pat
         ranker_ensemble([members[0], patch_ranker(r, np.zeros(r), np.ones(r))])
 
 
+def test_a_mirrored_ranker_averages_each_patch_and_its_mirror_image(ranked, tmp_path):
+    """``fit_ranker --mirror``: every member also scores the patch mirrored left-right; the branch reports
+    the mean of both views' scores and of their box deltas, the mirrored view's x moves mirrored back, in
+    onnxruntime equal to torch; a box move to the left seen in the mirror is still a move to the left."""
+    torch = pytest.importorskip("torch")
+    from polenet.runtime.ranker import ranker_scores
+    from polenet.train.fit_ranker import patch_ranker, ranker_ensemble
+
+    src, *_ = ranked
+    r = len(feature_names())
+    rng = np.random.default_rng(6)
+    torch.manual_seed(1)
+    nets = [patch_ranker(r, rng.normal(size=r), rng.uniform(0.5, 2, r), regress=True, spatial=32).eval()
+            for _ in range(2)]
+    with torch.no_grad():  # the box moves depend on the patch's side (spatial cells), unequal edges
+        for k, m in enumerate(nets):
+            m.head[2].weight.normal_(0, 1.0)
+            m.head[2].bias[1:] = torch.tensor([0.3, -0.1 * k, -0.2, 0.1])
+    net = ranker_ensemble(nets, mirror=True)
+    model, x, p = _graft_patch_ranker(src, tmp_path / "mirror.onnx", net, _ranker(patch_size=32, regress=True), rng, 5)
+    p[:, :, :, :16] //= 4  # a dark left half: the two views differ
+    with torch.no_grad():
+        fx, fp = torch.from_numpy(x), torch.from_numpy(p)
+        plain = [m(fx, fp) for m in nets]
+        mirrored = [m(fx, fp.flip(3)) for m in nets]
+    score = np.mean([o[0].numpy() for o in plain + mirrored], 0)
+    back = [(lambda m: np.stack([-m[:, 2], m[:, 1], -m[:, 0], m[:, 3]], 1))(o[1].numpy()) for o in mirrored]
+    deltas = np.mean([o[1].numpy() for o in plain] + back, 0)
+    s, d = ranker_scores(model, x, p, boxes=True)
+    np.testing.assert_allclose(s, score, atol=1e-5)
+    np.testing.assert_allclose(d, deltas, atol=1e-5)
+    assert np.abs(s - np.mean([o[0].numpy() for o in plain], 0)).max() > 1e-3  # the mirror view counts
+    # a patch symmetric left-right: both views agree, so the moves are symmetric (left -x0 = right x1 ...)
+    sym = np.concatenate([p[:, :, :, :16], p[:, :, :, :16][..., ::-1]], 3)
+    _, ds = ranker_scores(model, x, np.ascontiguousarray(sym), boxes=True)
+    np.testing.assert_allclose(ds[:, 0], -ds[:, 2], atol=1e-5)
+
+
 def test_a_spatial_patch_ranker_sees_where_in_the_patch_the_pole_is(ranked, tmp_path):
     """``fit_ranker --spatial``: the last feature map's cells are flattened, not averaged, so the head
     weighs each cell on its own (a column on the patch's left and on its right score apart); exported,
@@ -621,6 +662,13 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
     got = Ranker.from_metadata(model.metadata["ranker"])
     assert (got.patch_size, got.regress, got.prob_cuts) == (16, True, (0.5,))
     assert len(patch_rankers_of(out)[0]) == 2  # a joined file is itself a member of a later join
+    assert main(base + ["--join", str(files[1]), "--mirror"]) == 0  # one file, both views of each patch
+    model = OnnxModel.load(str(out))
+    assert model.metadata["ranker_fit"]["mirror"] is True
+    s, _ = ranker_scores(model, x, p, boxes=True)
+    with torch.no_grad():
+        flipped = nets[1](torch.from_numpy(x), torch.from_numpy(p).flip(3))[0].numpy()
+    np.testing.assert_allclose(s, (each[1][0].numpy() + flipped) / 2, atol=1e-5)
 
     capsys.readouterr()
     out.unlink()
