@@ -333,8 +333,27 @@ def _photometric(pb, gen):
     return torch.cat([img, x[:, 3:]], 1)
 
 
+def _prob_jitter(pb, gen):
+    """Patches ``(n, 5, S, S)`` (uint8 or float32, 0-255) with their probability channel made as unsure
+    as a network's map is on photos it was not trained on (float32 out, 0-255): each patch's logit
+    scaled by 0.4-1.0 (log-uniform) and shifted by -1.5..+0.5, plus per-pixel noise of sigma 0.3 (logit);
+    the image and mask channels as they are. Why: the ranker is fitted on proposals of photos the
+    PixelNet was trained on, whose maps are cleaner than on unseen ones (docs/training.md, session 23)."""
+    import torch
+
+    n = pb.shape[0]
+    x = pb.to(torch.float32)
+    q = (x[:, 4:5] / 255.0).clamp(1e-3, 1 - 1e-3)
+    logit = torch.log(q / (1 - q))
+    k = torch.exp(torch.empty(n, 1, 1, 1).uniform_(np.log(0.4), 0.0, generator=gen))
+    b = torch.empty(n, 1, 1, 1).uniform_(-1.5, 0.5, generator=gen)
+    noise = torch.randn(q.shape, generator=gen) * 0.3
+    return torch.cat([x[:, :4], torch.sigmoid(logit * k + b + noise) * 255.0], 1)
+
+
 def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: bool = False, spatial: bool = False,
-                photometric: bool = False, iou_target: bool = False, cosine: bool = False
+                photometric: bool = False, iou_target: bool = False, cosine: bool = False,
+                prob_jitter: bool = False
                 ) -> tuple[object, int, float, float, float]:
     """Fit the convolutional ranker on ``items`` (mirror augmentation, Adam, batch 128); after every
     epoch of :data:`PATCH_EPOCHS` score ``held`` and keep the best state by its AP50 over
@@ -347,7 +366,8 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
     not clipped to the image here as the runtime clips it: clipped, session 18's fit scored held-out AP50
     0.264 but ``poles-real/valid`` 0.149 against 0.174, docs/training.md; not kept.)
 
-    With ``photometric`` each training patch's image channels are also jittered (:func:`_photometric`).
+    With ``photometric`` each training patch's image channels are also jittered (:func:`_photometric`);
+    with ``prob_jitter`` its probability channel is made less sure (:func:`_prob_jitter`).
 
     With ``iou_target`` the score learns the box's IoU with its labelled pole (the moved box's where it
     regresses; 0 where no pole overlaps) as a soft BCE target instead of whether that IoU is >= 0.5 (an
@@ -392,6 +412,8 @@ def fit_patches(items: list[dict], held: list[dict], seed: int = 0, regress: boo
             pb = torch.where(flip[:, None, None, None], pb.flip(3), pb)
             if photometric:
                 pb = _photometric(pb, gen)
+            if prob_jitter:
+                pb = _prob_jitter(pb, gen)
             out = net.outputs(f[idx], pb)
             target = soft[idx] if iou_target else yt[idx]
             loss = 0.0
@@ -685,6 +707,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the model with each image resized (up or down) to this longest side, fit the "
                          "ranker there and store the side in the file (metadata work_side), so that the "
                          "detector runs it so (default: the file's own working size)")
+    ap.add_argument("--prob-jitter", action="store_true",
+                    help="the convolutional ranker's training patches get their probability channel made less "
+                         "sure (logit scaled, shifted and noised), as on photos the network has not seen "
+                         "(needs --patches)")
     ap.add_argument("--photometric", action="store_true",
                     help="the convolutional ranker's training patches get random gain, colour balance, offset "
                          "and gamma (needs --patches)")
@@ -713,6 +739,7 @@ def main(argv: list[str] | None = None) -> int:
     fitting = [f for f, on in (("--patches", args.patches), ("--regress", args.regress), ("--spatial", args.spatial),
                                ("--scales", args.scales), ("--work-side", args.work_side),
                                ("--ensemble", args.ensemble != 1), ("--photometric", args.photometric),
+                               ("--prob-jitter", args.prob_jitter),
                                ("--iou-target", args.iou_target), ("--cosine", args.cosine),
                                ("--cuts", args.cuts != ap.get_default("cuts")),
                                ("--prob-cuts", args.prob_cuts != ap.get_default("prob_cuts"))) if on]
@@ -735,7 +762,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--ensemble must be >= 1 and needs --patches, got {args.ensemble}")
     if args.work_side is not None and not 16 <= args.work_side <= 8192:
         ap.error(f"--work-side must be 16-8192 pixels, got {args.work_side}")
-    for flag, on in (("--photometric", args.photometric), ("--iou-target", args.iou_target), ("--cosine", args.cosine)):
+    for flag, on in (("--photometric", args.photometric), ("--iou-target", args.iou_target), ("--cosine", args.cosine),
+                     ("--prob-jitter", args.prob_jitter)):
         if on and not args.patches:
             ap.error(f"{flag} needs --patches")
     if args.spatial and (not args.patches or args.patches % 16):
@@ -750,7 +778,7 @@ def main(argv: list[str] | None = None) -> int:
         fit_items, held, base = _split(items, args.data[0])
         if args.patches:
             fits = [fit_patches(fit_items, held, args.seed + k, args.regress, args.spatial, args.photometric,
-                                args.iou_target, args.cosine) for k in range(args.ensemble)]
+                                args.iou_target, args.cosine, args.prob_jitter) for k in range(args.ensemble)]
             net, ep, n_iou, a, f1, thr = fits[0]
             if len(fits) > 1 or args.mirror:  # the members' mean, its NMS IoU and threshold chosen again
                 net, ep = ranker_ensemble([f[0] for f in fits], args.mirror), [f[1] for f in fits]
@@ -763,7 +791,7 @@ def main(argv: list[str] | None = None) -> int:
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
                 "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target,
-                "cosine": args.cosine, "mirror": args.mirror}
+                "cosine": args.cosine, "mirror": args.mirror, "prob_jitter": args.prob_jitter}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches), work_side=args.work_side)
             return _report(args, info, base, a, ranker, n_iou)

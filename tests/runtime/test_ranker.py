@@ -246,7 +246,7 @@ def test_fit_ranker_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["photos", "--data", str(tmp_path), "--out", str(out), "--photometric"])
     assert "--photometric needs --patches" in capsys.readouterr().err
-    for flag in ("--iou-target", "--cosine"):
+    for flag in ("--iou-target", "--cosine", "--prob-jitter"):
         with pytest.raises(SystemExit):
             main(["photos", "--data", str(tmp_path), "--out", str(out), flag])
         assert f"{flag} needs --patches" in capsys.readouterr().err
@@ -280,6 +280,26 @@ def test_photometric_jitter_changes_the_image_channels_only_and_stays_in_range()
     assert torch.all(torch.diff(b[order]) >= -1e-4)
     # the same generator state, the same jitter (seeded fits repeat)
     assert torch.equal(_photometric(pb, torch.Generator().manual_seed(0)), out)
+
+
+def test_prob_jitter_makes_the_probability_channel_less_sure_and_leaves_the_rest():
+    """``fit_ranker --prob-jitter``: only the probability channel changes, it stays in 0-255, a sure map
+    (0 / 255) becomes less sure on average, and its order within a patch is mostly kept (the noise is
+    small against the logit's scale)."""
+    torch = pytest.importorskip("torch")
+    from polenet.train.fit_ranker import _prob_jitter
+
+    g = torch.Generator().manual_seed(0)
+    pb = torch.randint(0, 256, (64, 5, 12, 12), dtype=torch.uint8)
+    pb[:, 4] = torch.where(torch.rand(64, 12, 12) < 0.5, 0, 255).to(torch.uint8)  # a sure map
+    out = _prob_jitter(pb, g)
+    assert out.dtype == torch.float32 and out.shape == pb.shape
+    assert torch.equal(out[:, :4], pb[:, :4].to(torch.float32))  # image and mask untouched
+    assert out.min() >= 0 and out.max() <= 255
+    hi, lo = pb[:, 4] == 255, pb[:, 4] == 0
+    assert out[:, 4][hi].mean() < 250 and out[:, 4][lo].mean() > 0.5  # pulled away from 0 / 255
+    assert (out[:, 4][hi].mean() - out[:, 4][lo].mean()) > 100  # still a map of the pole
+    assert torch.equal(_prob_jitter(pb, torch.Generator().manual_seed(0)), out)  # seeded fits repeat
 
 
 def test_patches_hold_the_image_the_mask_and_the_probability():
