@@ -284,8 +284,8 @@ def test_photometric_jitter_changes_the_image_channels_only_and_stays_in_range()
 
 def test_prob_jitter_makes_the_probability_channel_less_sure_and_leaves_the_rest():
     """``fit_ranker --prob-jitter``: only the probability channel changes, it stays in 0-255, a sure map
-    (0 / 255) becomes less sure on average, and its order within a patch is mostly kept (the noise is
-    small against the logit's scale)."""
+    (0 / 255) becomes less sure on average yet keeps the pole's pixels well above the rest, and the same
+    generator state gives the same jitter."""
     torch = pytest.importorskip("torch")
     from polenet.train.fit_ranker import _prob_jitter
 
