@@ -18,13 +18,17 @@ ap.add_argument("--max-side", type=int, default=320); ap.add_argument("--steps",
 ap.add_argument("--dil", default="1,2,4,8,16"); ap.add_argument("--lr", type=float, default=0.01); ap.add_argument("--stride", type=int, default=2)
 ap.add_argument("--balance", type=float, default=0.5, help="weight share of pole pixels")
 ap.add_argument("--dice", type=float, default=0.0, help="weight of the soft Dice term (train.module.pixel_loss)")
-ap.add_argument("--arch", default="dilated", choices=("dilated", "unet")); ap.add_argument("--widths", default="16,32,48,64")
+ap.add_argument("--arch", default="dilated", choices=("dilated", "unet", "effnet"))
+ap.add_argument("--pretrained", help="arch effnet: ImageNet encoder weights (a name of polenet.perception.pixelnet.BACKBONES or a .pth)"); ap.add_argument("--widths", default="16,32,48,64")
 ap.add_argument("--load", help="skip training: a saved state_dict (--save) or a training checkpoint's PixelNet")
 ap.add_argument("--no-norm", action="store_true"); ap.add_argument("--threads", type=int, default=1); ap.add_argument("--save", help="write the trained PixelNet's state_dict here")
 a = ap.parse_args(); torch.manual_seed(0); torch.set_num_threads(a.threads)
 dm = PoleDataModule(data=a.train, max_side=a.max_side, crop_width=None, batch_size=8, val_fraction=0.0001, seed=0); dm.setup("fit")
 vm = PoleDataModule(data=a.valid, max_side=a.max_side, crop_width=None, batch_size=8, val_fraction=0.0001, seed=0); vm.setup("fit")
 net = PixelNet(a.channels, tuple(int(x) for x in a.dil.split(",")), a.stride, arch=a.arch, widths=tuple(int(x) for x in a.widths.split(",")), norm=not a.no_norm)
+if a.pretrained:
+    from polenet.perception.pixelnet import load_backbone
+    print("backbone tensors loaded:", load_backbone(net, a.pretrained))
 opt = torch.optim.Adam(net.parameters(), lr=a.lr)
 sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=a.lr, total_steps=a.steps, pct_start=0.1)
 step = 0; t0 = time.time()
