@@ -31,6 +31,30 @@ __all__ = ["perception_from_onnx", "main"]
 _PREFIX = "perception."
 
 
+def _unfold_batch_norms(tensors: dict, state: dict, net) -> dict:
+    """The exporter folds a batch norm that follows a bias-free convolution into it: the file holds the
+    scaled ``<conv>.weight`` and a ``<conv>.weight_bias``, and none of the norm's tensors. Give the norm
+    (the next module of the same ``Sequential``) the identity statistics (mean 0, variance ``1 - eps``,
+    scale 1) and the folded bias as its shift: the same function in eval mode, to float rounding. A
+    fine-tune in train mode then normalises by batch statistics again, from these starting values."""
+    import torch
+
+    out = dict(tensors)
+    for name in [n for n in tensors if n.endswith(".weight_bias")]:
+        conv = name[: -len(".weight_bias")]
+        parent, _, idx = conv.rpartition(".")
+        bn = f"{parent}.{int(idx) + 1}" if idx.isdigit() else None
+        if bn is None or f"{bn}.running_var" not in state:
+            continue  # not a folded norm: left for the unknown-tensor check to name
+        module = net.get_submodule(bn)
+        bias = torch.as_tensor(np.array(out.pop(name)))
+        out[f"{bn}.weight"] = np.ones(bias.shape, np.float32)
+        out[f"{bn}.bias"] = bias.numpy().astype(np.float32)
+        out[f"{bn}.running_mean"] = np.zeros(bias.shape, np.float32)
+        out[f"{bn}.running_var"] = np.full(bias.shape, 1.0 - module.eps, np.float32)
+    return out
+
+
 def perception_from_onnx(model) -> tuple["object", dict]:
     """The :class:`PolePerception` of an exported file (an :class:`~polenet.runtime.model.OnnxModel`) and its
     metadata. ``InputError`` naming the file when it holds no perception config or its tensors do not fit it."""
@@ -51,6 +75,7 @@ def perception_from_onnx(model) -> tuple["object", dict]:
     graph = onnx.load(os.fspath(model.path)).graph
     tensors = {i.name[len(_PREFIX):]: numpy_helper.to_array(i) for i in graph.initializer if i.name.startswith(_PREFIX)}
     state = net.state_dict()
+    tensors = _unfold_batch_norms(tensors, state, net)
     unknown = sorted(set(tensors) - set(state))
     if unknown:
         raise InputError(model.path, f"tensors the network does not have: {', '.join(unknown[:5])}")

@@ -76,3 +76,29 @@ def test_a_file_without_its_config_is_one_line_error(tmp_path, capsys):
     assert not out.exists()
     assert main([str(tmp_path / "missing.onnx"), "--out", str(out)]) == 2
     assert "missing.onnx" in capsys.readouterr().out and not out.exists()
+
+
+def test_a_network_with_folded_batch_norms_comes_back(tmp_path):
+    """The exporter folds each batch norm into the bias-free convolution before it (``<conv>.weight_bias``,
+    no norm tensors in the file): the rebuilt network gives the file's outputs (an ``effnet`` PixelNet,
+    with batch norms after every convolution, and trained-looking norm statistics)."""
+    from polenet.export.from_onnx import perception_from_onnx
+    from polenet.export.onnx_export import export_model
+    from polenet.export.parity import parity_report
+    from polenet.perception.model import PolePerception
+
+    torch.manual_seed(0)
+    net = PolePerception.from_config({"pixelnet": {"arch": "effnet", "widths": [8], "stride": 1}})
+    with torch.no_grad():  # norms far from identity, so that a dropped norm would show
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5), m.bias.uniform_(-0.2, 0.2)
+    path = export_model(net.eval(), tmp_path / "bn.onnx")
+    back, _ = perception_from_onnx(OnnxModel.load(str(path)))
+    img = cv2.imread(str(DEMO))[:96, :128]
+    report = parity_report(back, path, images=[img])
+    assert report["segment_mask"] == 0 and report["scores_max_abs_diff"] < 1e-4
+    x = torch.rand(1, 3, 40, 52, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        torch.testing.assert_close(back.pixelnet(x), net.pixelnet(x), atol=1e-4, rtol=1e-4)
