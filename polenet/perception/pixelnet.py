@@ -8,6 +8,8 @@ the pipeline (segments, Hu features, MLP) is unchanged. Plain Conv/ReLU: exports
 """
 from __future__ import annotations
 
+import os
+
 import torch
 from torch import nn
 
@@ -86,6 +88,7 @@ class _MBConv(nn.Module):
         layers += _conv_bn(mid, mid, k, stride, groups=mid) + [nn.ReLU6()]
         layers += _conv_bn(mid, cout, 1)
         self.body = nn.Sequential(*layers)
+        self.expands = expand != 1  # whether the block starts with the 1x1 expansion (its first conv + bn)
         self.skip = stride == 1 and cin == cout
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -155,7 +158,6 @@ def load_backbone(net: "PixelNet", source: str) -> int:
         spec = importlib.util.find_spec(pkg)
         if spec is None or not spec.submodule_search_locations:
             raise InputError(source, f"backbone weights not installed: pip install {pkg.replace('_', '-')}")
-        import os
         path = os.path.join(list(spec.submodule_search_locations)[0], rel)
     try:
         theirs = torch.load(path, map_location="cpu", weights_only=True)
@@ -167,7 +169,7 @@ def load_backbone(net: "PixelNet", source: str) -> int:
     # our names -> theirs: stem conv/bn, then per block the Sequential's conv/bn layers in order
     mapping = {"stem.0": "_conv_stem", "stem.1": "_bn0"}
     for i, block in enumerate(enc.blocks):
-        names = ["_expand_conv", "_bn0"] if len(block.body) == 8 else []
+        names = ["_expand_conv", "_bn0"] if block.expands else []
         names += ["_depthwise_conv", "_bn1", "_project_conv", "_bn2"]
         convs_bns = [j for j, m in enumerate(block.body) if isinstance(m, (nn.Conv2d, nn.BatchNorm2d))]
         for j, name in zip(convs_bns, names):
