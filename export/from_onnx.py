@@ -37,8 +37,6 @@ def _unfold_batch_norms(tensors: dict, state: dict, net) -> dict:
     (the next module of the same ``Sequential``) the identity statistics (mean 0, variance ``1 - eps``,
     scale 1) and the folded bias as its shift: the same function in eval mode, to float rounding. A
     fine-tune in train mode then normalises by batch statistics again, from these starting values."""
-    import torch
-
     out = dict(tensors)
     for name in [n for n in tensors if n.endswith(".weight_bias")]:
         conv = name[: -len(".weight_bias")]
@@ -47,9 +45,9 @@ def _unfold_batch_norms(tensors: dict, state: dict, net) -> dict:
         if bn is None or f"{bn}.running_var" not in state:
             continue  # not a folded norm: left for the unknown-tensor check to name
         module = net.get_submodule(bn)
-        bias = torch.as_tensor(np.array(out.pop(name)))
+        bias = np.asarray(out.pop(name), np.float32)
         out[f"{bn}.weight"] = np.ones(bias.shape, np.float32)
-        out[f"{bn}.bias"] = bias.numpy().astype(np.float32)
+        out[f"{bn}.bias"] = bias
         out[f"{bn}.running_mean"] = np.zeros(bias.shape, np.float32)
         out[f"{bn}.running_var"] = np.full(bias.shape, 1.0 - module.eps, np.float32)
     return out

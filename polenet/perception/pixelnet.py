@@ -101,7 +101,7 @@ class _LiteFPN(nn.Module):
     the stride 4, 8 and 16 features (24, 40, 112 channels) projected to ``width`` channels, each coarser
     level upsampled (bilinear, to the finer level's size) and added, a 3x3 convolution and a 1x1 head:
     logits at a quarter of the input size. Input RGB in [0, 1], scaled to [-1, 1] as the ImageNet
-    weights expect. About 0.5 M weights."""
+    weights expect. 0.73 M weights at ``width`` 48."""
 
     def __init__(self, width: int = 48):
         super().__init__()
@@ -175,7 +175,7 @@ def load_backbone(net: "PixelNet", source: str) -> int:
         for j, name in zip(convs_bns, names):
             mapping[f"blocks.{i}.body.{j}"] = f"_blocks.{i}.{name}"
     ours = enc.state_dict()
-    new, n = {}, 0
+    new = {}
     for key in ours:
         prefix, _, leaf = key.rpartition(".")
         if prefix not in mapping:
@@ -184,9 +184,8 @@ def load_backbone(net: "PixelNet", source: str) -> int:
         if not isinstance(theirs, dict) or src not in theirs or theirs[src].shape != ours[key].shape:
             raise InputError(path, f"not EfficientNet-Lite0 weights (no {src} of shape {tuple(ours[key].shape)})")
         new[key] = theirs[src]
-        n += 1
     enc.load_state_dict(new, strict=False)
-    return n
+    return len(new)
 
 
 def pixel_features(image: torch.Tensor) -> torch.Tensor:
@@ -295,8 +294,6 @@ class PixelNet(nn.Module):
             s = self.stride - 1
             x = nn.functional.avg_pool2d(nn.functional.pad(x, (0, s, 0, s), mode="replicate"), self.stride, self.stride)
         y = self.body(x)
-        if self.arch == "effnet":  # the decoder's quarter-size logits, back to the input's size
-            return nn.functional.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
-        if self.stride > 1:
+        if self.stride > 1 or self.arch == "effnet":  # (effnet: the decoder's logits are at a quarter size)
             y = nn.functional.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
         return y
