@@ -11,6 +11,7 @@ in INTERFACE.md. Polygons are stored in the same continuous coordinates as COCO 
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import random
@@ -191,6 +192,27 @@ def source_id(name: str) -> str:
     p = Path(name)
     stem = str(p.with_suffix("")) if p.suffix.lower() in IMAGE_SUFFIXES + (".txt", ".json") else str(p)
     return _RF_SUFFIX.sub("", stem.replace(os.sep, "/"))
+
+
+def parse_fold(spec: str) -> tuple[int, int]:
+    """``"k/K"`` -> ``(k, K)``: fold ``k`` of ``K`` (``0 <= k < K``, ``K >= 2``); ``ValueError`` otherwise."""
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(spec))
+    if not m or not (int(m[2]) >= 2 and int(m[1]) < int(m[2])):
+        raise ValueError(f"a fold is k/K with 0 <= k < K and K >= 2, got {spec!r}")
+    return int(m[1]), int(m[2])
+
+
+def fold_of(source: str, folds: int) -> int:
+    """The fold (``0 .. folds - 1``) a source (:func:`source_id`) falls in: its name's MD5 modulo ``folds``,
+    the same on every machine and for every subset it is part of (out-of-fold fits: one model per fold,
+    trained without it, run on it)."""
+    return int(hashlib.md5(source.encode()).hexdigest(), 16) % folds
+
+
+def without_fold(dataset: LabelledDataset, spec: str) -> LabelledDataset:
+    """``dataset`` less the images of fold ``spec`` (``"k/K"``, :func:`parse_fold`, by :func:`fold_of`)."""
+    k, n = parse_fold(spec)
+    return dataset.subset([i for i, it in enumerate(dataset.items) if fold_of(it.source, n) != k])
 
 
 def split_by_source(dataset: LabelledDataset, val_fraction: float, seed: int = 0
@@ -399,5 +421,5 @@ def load_dataset(path: str | os.PathLike, layout: str | None = None) -> Labelled
 
 __all__ = [
     "CATEGORIES", "Instance", "LabelledImage", "LabelledDataset", "load_dataset", "detect_layout",
-    "split_by_source", "source_id", "polygons_to_mask",
+    "split_by_source", "source_id", "polygons_to_mask", "parse_fold", "fold_of", "without_fold",
 ]

@@ -26,12 +26,12 @@ import numpy as np
 
 from polenet.errors import InputError
 
-__all__ = ["perception_from_onnx", "main"]
+__all__ = ["perception_from_onnx", "unfold_batch_norms", "main"]
 
 _PREFIX = "perception."
 
 
-def _unfold_batch_norms(tensors: dict, state: dict, net) -> dict:
+def unfold_batch_norms(tensors: dict, state: dict, net) -> dict:
     """The exporter folds a batch norm that follows a bias-free convolution into it: the file holds the
     scaled ``<conv>.weight`` and a ``<conv>.weight_bias``, and none of the norm's tensors. Give the norm
     (the next module of the same ``Sequential``) the identity statistics (mean 0, variance ``1 - eps``,
@@ -73,7 +73,7 @@ def perception_from_onnx(model) -> tuple["object", dict]:
     graph = onnx.load(os.fspath(model.path)).graph
     tensors = {i.name[len(_PREFIX):]: numpy_helper.to_array(i) for i in graph.initializer if i.name.startswith(_PREFIX)}
     state = net.state_dict()
-    tensors = _unfold_batch_norms(tensors, state, net)
+    tensors = unfold_batch_norms(tensors, state, net)
     unknown = sorted(set(tensors) - set(state))
     if unknown:
         raise InputError(model.path, f"tensors the network does not have: {', '.join(unknown[:5])}")

@@ -313,8 +313,16 @@ class PoleDataModule(L.LightningDataModule):
                  max_side: int | None = 768, crop_width: int | None = 320, batch_size: int = 4,
                  limit: int | None = None,
                  num_workers: int = 0, seed: int = 0, augment: dict | None = None,
-                 exposure: dict | None = None):
+                 exposure: dict | None = None, fold: str | None = None):
+        """``fold``: ``"k/K"`` leaves out fold k of K of ``data`` (by source, :func:`polenet.data.dataset.fold_of`)
+        before anything else, for out-of-fold fits (``fit_ranker --fold-model``)."""
         super().__init__()
+        if fold is not None:
+            from polenet.data.dataset import parse_fold
+            try:
+                parse_fold(fold)
+            except ValueError as exc:
+                raise InputError(None, f"data.fold: {exc}") from None
         self.save_hyperparameters()
         self.exposure = exposure_rule(exposure)
         self.train_set: PoleImages | None = None
@@ -328,6 +336,11 @@ class PoleDataModule(L.LightningDataModule):
 
         hp = self.hparams
         dataset = pooled_dataset([p for p in str(hp.data).split(os.pathsep) if p])
+        if hp.get("fold"):
+            from polenet.data.dataset import without_fold
+            n = len(dataset)
+            dataset = without_fold(dataset, hp.fold)
+            log.info("fold %s left out: %d of %d images", hp.fold, n - len(dataset), n)
         if hp.val:
             train_items, val_items = list(dataset), list(load_dataset(hp.val))
         else:

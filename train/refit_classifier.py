@@ -101,8 +101,9 @@ def choose_pixel_threshold(recall: dict[float, tuple[int, int]]) -> float:
 def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr: float = 0.01,
                      pos_weight: float = 2.0, val_fraction: float = 0.2, seed: int = 0,
                      calibrate_pixels: bool = True, pixel_score: bool | None = None,
-                     segment_target: str = "majority") -> dict:
-    """Refit the MLP of ``checkpoint`` on ``data``; write ``out``. Returns the figures (counts, F1)."""
+                     segment_target: str = "majority", fold: str | None = None) -> dict:
+    """Refit the MLP of ``checkpoint`` on ``data`` (less ``fold``, ``"k/K"``, as the data module's); write
+    ``out``. Returns the figures (counts, F1)."""
     from polenet.train.datamodule import PoleDataModule
     from polenet.train.module import best_f1_threshold
 
@@ -127,7 +128,7 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
         new.load_state_dict(state, strict=False)
         net = new.eval()
     dm = PoleDataModule(data=data, max_side=max_side, crop_width=None, batch_size=4, val_fraction=val_fraction,
-                        seed=seed, exposure=ckpt.get("polenet", {}).get("exposure"))
+                        seed=seed, exposure=ckpt.get("polenet", {}).get("exposure"), fold=fold)
     dm.setup()
     pixel = {}
     if calibrate_pixels and net.pixelnet is not None:
@@ -240,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threshold-only", action="store_true",
                    help="change nothing but the decision threshold, chosen on validation by --segment-target "
                         "(calibrate_threshold; use --segment-target box for the evaluation's rule)")
+    p.add_argument("--fold", default=None, metavar="k/K",
+                   help="leave out fold k of K of --data (by photo; as the training's data.fold)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -248,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         print(refit_classifier(args.checkpoint, args.data, args.out, steps=args.steps,
                                calibrate_pixels=not args.no_pixel_threshold, pixel_score=args.pixel_score,
-                               segment_target=args.segment_target))
+                               segment_target=args.segment_target, fold=args.fold))
     except InputError as exc:
         print(f"polenet: error: {exc}")
         return 2

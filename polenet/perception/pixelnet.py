@@ -13,7 +13,7 @@ import os
 import torch
 from torch import nn
 
-__all__ = ["pixel_features", "PixelNet", "load_backbone", "BACKBONES"]
+__all__ = ["pixel_features", "PixelNet", "LiteEncoder", "load_backbone", "load_lite0", "BACKBONES"]
 
 # EfficientNet-Lite0's blocks (Tan & Le 2019, the "lite" variant: no squeeze-excitation, ReLU6, fixed
 # stem), as (expand ratio, kernel, stride, output channels, repeats); the encoder keeps the stages up to
@@ -96,6 +96,37 @@ class _MBConv(nn.Module):
         return x + y if self.skip else y
 
 
+def _lite0_layers() -> tuple[nn.Module, list[nn.Module], dict]:
+    """EfficientNet-Lite0's stem and its blocks to stride 16 (:data:`_LITE0`), and per stride the index
+    and channels of the last block there."""
+    stem = nn.Sequential(*_conv_bn(3, 32, 3, 2), nn.ReLU6())
+    blocks, last, cin, s = [], {}, 32, 2
+    for expand, k, stride, cout, reps in _LITE0:
+        for r in range(reps):
+            blocks.append(_MBConv(cin, cout, expand, k, stride if r == 0 else 1))
+            cin = cout
+        s *= stride
+        last[s] = (len(blocks) - 1, cout)
+    return stem, blocks, last
+
+
+class LiteEncoder(nn.Module):
+    """EfficientNet-Lite0's encoder alone, stem and blocks to stride 16 (112 channels; the first 11
+    blocks, as :class:`_LiteFPN` has them): ``(B, 3, H, W)`` RGB in [0, 1] -> ``(B, 112, H/16, W/16)``.
+    :func:`load_lite0` loads its ImageNet weights (the proposal ranker's image branch,
+    :func:`polenet.train.fit_ranker.patch_ranker`)."""
+
+    channels = 112
+
+    def __init__(self):
+        super().__init__()
+        self.stem, blocks, _ = _lite0_layers()
+        self.blocks = nn.Sequential(*blocks)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.blocks(self.stem(2.0 * x - 1.0))
+
+
 class _LiteFPN(nn.Module):
     """EfficientNet-Lite0's encoder to stride 16 and a small feature-pyramid decoder (Lin et al. 2017):
     the stride 4, 8 and 16 features (24, 40, 112 channels) projected to ``width`` channels, each coarser
@@ -105,14 +136,7 @@ class _LiteFPN(nn.Module):
 
     def __init__(self, width: int = 48):
         super().__init__()
-        self.stem = nn.Sequential(*_conv_bn(3, 32, 3, 2), nn.ReLU6())
-        blocks, last, cin, s = [], {}, 32, 2
-        for expand, k, stride, cout, reps in _LITE0:
-            for r in range(reps):
-                blocks.append(_MBConv(cin, cout, expand, k, stride if r == 0 else 1))
-                cin = cout
-            s *= stride
-            last[s] = (len(blocks) - 1, cout)  # the last block at each stride feeds the pyramid
+        self.stem, blocks, last = _lite0_layers()
         self.blocks = nn.ModuleList(blocks)
         self.taps = tuple(last[s][0] for s in (4, 8, 16))
         self.lateral = nn.ModuleList(nn.Conv2d(last[s][1], width, 1) for s in (4, 8, 16))
@@ -147,10 +171,17 @@ def load_backbone(net: "PixelNet", source: str) -> int:
     Raises:
         InputError: the file is missing, unreadable, or not EfficientNet-Lite0's.
     """
-    from polenet.errors import InputError
-
     if net.arch != "effnet":
         raise ValueError(f"load_backbone needs a pixelnet with arch 'effnet', this one is {net.arch!r}")
+    return load_lite0(net.body, source)
+
+
+def load_lite0(enc: nn.Module, source: str) -> int:
+    """:func:`load_backbone` for any module with EfficientNet-Lite0's ``stem`` and ``blocks`` (a
+    :class:`LiteEncoder`, or an ``effnet`` PixelNet's encoder): ``source`` a name of :data:`BACKBONES` or a
+    ``.pth`` path; returns the number of tensors loaded; ``InputError`` for a missing or wrong file."""
+    from polenet.errors import InputError
+
     path = source
     if source in BACKBONES:
         import importlib.util
@@ -165,7 +196,6 @@ def load_backbone(net: "PixelNet", source: str) -> int:
         raise InputError(path, "backbone weights file does not exist") from None
     except Exception as exc:
         raise InputError(path, f"not a loadable state dict: {str(exc).splitlines()[0][:200]}") from None
-    enc = net.body
     # our names -> theirs: stem conv/bn, then per block the Sequential's conv/bn layers in order
     mapping = {"stem.0": "_conv_stem", "stem.1": "_bn0"}
     for i, block in enumerate(enc.blocks):

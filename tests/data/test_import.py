@@ -109,6 +109,24 @@ def test_split_by_source_keeps_roboflow_copies_together():
     assert [i.path for i in v1] == [i.path for i in v2]
 
 
+def test_folds_partition_by_source_and_bad_specs_are_refused():
+    from polenet.data.dataset import fold_of, parse_fold, without_fold
+
+    ds = load_dataset(FIX / "yolo")
+    assert parse_fold("1/3") == (1, 3) and parse_fold(" 0 / 2 ") == (0, 2)
+    for bad in ("2/2", "0/1", "1", "-1/2", "a/b", ""):
+        with pytest.raises(ValueError, match="k/K"):
+            parse_fold(bad)
+    for n in (2, 3):
+        kept = [without_fold(ds, f"{k}/{n}") for k in range(n)]
+        # each image is left out of exactly one fold's dataset, and a source's copies go together
+        for it in ds:
+            assert sum(it.path not in [x.path for x in d] for d in kept) == 1
+            assert fold_of(it.source, n) == next(k for k, d in enumerate(kept) if it.path not in [x.path for x in d])
+    # the rule is the name's MD5, the same on every machine (a fold's network and its proposals agree)
+    assert [fold_of(s, 2) for s in ("street_01_jpg", "street_02", "empty")] == [1, 0, 1]
+
+
 @pytest.mark.skipif(not (REAL / "train").is_dir(), reason="needs /work/shared/data/poles-real")
 def test_poles_real_split_has_no_shared_source():
     ds = load_dataset(REAL / "train")

@@ -692,9 +692,22 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
 
     capsys.readouterr()
     out.unlink()
-    other = tmp_path / "other.onnx"
-    add_branch(Path(src.path), other, None, None, _ranker(patch_size=16, regress=True), {"source_sha256": "0" * 64},
+    import onnx
+    from onnx import numpy_helper
+
+    other_net = onnx.load(src.path)  # another network: one of its weights changed
+    t = next(t for t in other_net.graph.initializer if t.name.startswith("perception.") and t.dims)
+    t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t) * 1.01, t.name))
+    onnx.save(other_net, tmp_path / "other-net.onnx")
+    other, same = tmp_path / "other.onnx", tmp_path / "same.onnx"
+    add_branch(tmp_path / "other-net.onnx", other, None, None, _ranker(patch_size=16, regress=True),
+               {"source_sha256": "0" * 64}, sub=patch_branch_proto(nets[0], r, 16))
+    # fitted on another file of the same network (the file given has a ranker of its own, say): joined
+    add_branch(Path(src.path), same, None, None, _ranker(patch_size=16, regress=True), {"source_sha256": "1" * 64},
                sub=patch_branch_proto(nets[0], r, 16))
+    assert main(base + ["--join", str(files[1]), "--join", str(same)]) == 0 and out.exists()
+    capsys.readouterr()
+    out.unlink()
     cuts = tmp_path / "cuts.onnx"
     add_branch(Path(src.path), cuts, None, None, _ranker(patch_size=16, regress=True, prob_cuts=(0.3,)),
                {"source_sha256": src.sha256}, sub=patch_branch_proto(nets[0], r, 16))
@@ -708,3 +721,49 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
             main(base + extra)
         assert "--join takes two or more files" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_out_of_fold_proposals_come_from_the_model_that_never_saw_the_photo(tmp_path, capsys):
+    """``fit_ranker --fold-model A --fold-model B``: each photo's proposals are those of the file of its
+    fold (``fold_of(source, 2)``), checked against each file's own collection (the demo pair's views);
+    the cache keeps them apart from the plain collection; one fold file is refused."""
+    pytest.importorskip("torch")
+    import onnx
+    from onnx import numpy_helper
+
+    from polenet.data.dataset import fold_of, load_dataset
+    from polenet.train.fit_ranker import cached_collect, collect, main
+
+    src = OnnxModel.load("photos")
+    other = onnx.load(src.path)  # a second network: its pixel logits raised (other probabilities and features)
+    for t in other.graph.initializer:
+        if t.name == "perception.pixelnet.body.head.bias":
+            t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t) + 1.5, t.name))
+    onnx.save(other, tmp_path / "other.onnx")
+    folds = (str(src.path), str(tmp_path / "other.onnx"))
+    data = tmp_path / "yolo"  # the demo pair's two views as photos of a YOLO set, one in each fold
+    (data / "images").mkdir(parents=True)
+    (data / "labels").mkdir()
+    demo = write_demo_pair(tmp_path / "demo")
+    for view in ("left", "right"):
+        cv2.imwrite(str(data / "images" / f"{view}_a.png"), cv2.imread(str(demo / f"{view}.png")))
+        (data / "labels" / f"{view}_a.txt").write_text("0 0.5 0.5 0.1 0.8\n")
+    data = str(data)
+    r = _ranker(patch_size=16)
+    each = [collect(f, [data], r) for f in folds]
+    oof = collect(src.path, [data], r, fold_models=folds)
+    sources = [it.source for it in load_dataset(data)]
+    assert [fold_of(s, 2) for s in sources] == [0, 1]  # left_a, right_a
+    assert any(not np.array_equal(a["features"], b["features"]) for a, b in zip(*each))  # the files differ
+    for i, (it, s) in enumerate(zip(oof, sources)):
+        want = each[fold_of(s, 2)][i]
+        np.testing.assert_array_equal(it["features"], want["features"])
+        np.testing.assert_array_equal(it["boxes"], want["boxes"])
+    cache = tmp_path / "c.pkl"
+    plain = cached_collect(src.path, src.sha256, [data], r, None, cache)
+    again = cached_collect(src.path, src.sha256, [data], r, None, cache, folds)  # not the plain cache's
+    assert [len(a["boxes"]) for a in again] == [len(a["boxes"]) for a in oof]
+    assert any(not np.array_equal(a["features"], b["features"]) for a, b in zip(plain, again))
+    with pytest.raises(SystemExit):
+        main(["photos", "--data", data, "--out", str(tmp_path / "o.onnx"), "--fold-model", folds[0]])
+    assert "--fold-model takes one file per fold" in capsys.readouterr().err
