@@ -101,9 +101,12 @@ def choose_pixel_threshold(recall: dict[float, tuple[int, int]]) -> float:
 def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr: float = 0.01,
                      pos_weight: float = 2.0, val_fraction: float = 0.2, seed: int = 0,
                      calibrate_pixels: bool = True, pixel_score: bool | None = None,
-                     segment_target: str = "majority", fold: str | None = None) -> dict:
+                     segment_target: str = "majority", fold: str | None = None,
+                     pixel_threshold: float | None = None) -> dict:
     """Refit the MLP of ``checkpoint`` on ``data`` (less ``fold``, ``"k/K"``, as the data module's); write
-    ``out``. Returns the figures (counts, F1)."""
+    ``out``. ``pixel_threshold``: the PixelNet threshold to use, instead of choosing it on validation
+    (an out-of-fold network given the full network's, so that its segments are cut alike). Returns the
+    figures (counts, F1)."""
     from polenet.train.datamodule import PoleDataModule
     from polenet.train.module import best_f1_threshold
 
@@ -131,7 +134,12 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
                         seed=seed, exposure=ckpt.get("polenet", {}).get("exposure"), fold=fold)
     dm.setup()
     pixel = {}
-    if calibrate_pixels and net.pixelnet is not None:
+    if pixel_threshold is not None:
+        if net.pixelnet is None:
+            raise InputError(checkpoint, "--pixel-threshold needs a model with a PixelNet front end")
+        pixel = {"pixel_threshold": float(pixel_threshold), "pixel_threshold_before": net.pixelnet.threshold}
+        net.pixelnet.threshold = float(pixel_threshold)
+    elif calibrate_pixels and net.pixelnet is not None:
         recall = pixel_threshold_recall(net, dm.val_dataloader())
         before = net.pixelnet.threshold
         if max((h for h, _ in recall.values()), default=0) > 0:
@@ -241,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threshold-only", action="store_true",
                    help="change nothing but the decision threshold, chosen on validation by --segment-target "
                         "(calibrate_threshold; use --segment-target box for the evaluation's rule)")
+    p.add_argument("--pixel-threshold", type=float, default=None, metavar="LOGIT",
+                   help="use this PixelNet threshold (a logit) instead of choosing it on validation")
     p.add_argument("--fold", default=None, metavar="k/K",
                    help="leave out fold k of K of --data (by photo; as the training's data.fold)")
     args = p.parse_args(argv)
@@ -251,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         print(refit_classifier(args.checkpoint, args.data, args.out, steps=args.steps,
                                calibrate_pixels=not args.no_pixel_threshold, pixel_score=args.pixel_score,
-                               segment_target=args.segment_target, fold=args.fold))
+                               segment_target=args.segment_target, fold=args.fold,
+                               pixel_threshold=args.pixel_threshold))
     except InputError as exc:
         print(f"polenet: error: {exc}")
         return 2

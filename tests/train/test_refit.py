@@ -40,6 +40,12 @@ def test_refit_with_pixel_score_exports_and_runs(tmp_path):
     ck = torch.load(out, weights_only=True)
     assert ck["polenet"]["net_config"]["classifier"]["pixel_score"] is True
     assert ck["polenet"]["net_config"]["pixelnet"]["threshold"] == figures["pixel_threshold"]
+    # a fixed threshold instead of the choice, and a fold of the pairs left out (an out-of-fold network's refit)
+    whole, fixed = (refit_classifier(str(run / "checkpoints" / "last.ckpt"), str(toy), str(tmp_path / "fixed.ckpt"),
+                                     steps=20, pixel_score=True, pixel_threshold=1.3, fold=f) for f in (None, "0/2"))
+    assert fixed["pixel_threshold"] == 1.3 and "val_poles_one_segment" not in fixed
+    assert torch.load(tmp_path / "fixed.ckpt", weights_only=True)["polenet"]["net_config"]["pixelnet"]["threshold"] == 1.3
+    assert 0 < fixed["train_segments"] + fixed["val_segments"] < whole["train_segments"] + whole["val_segments"]
     onnx_path = tmp_path / "m.onnx"
     assert main(["export", str(out), "--out", str(onnx_path)]) == 0
     from polenet.runtime.model import OnnxModel
