@@ -248,6 +248,11 @@ def _collate(batch: list[dict]) -> dict:
     return {k: (torch.stack(v) if k != "path" else v) for k, v in out.items()}
 
 
+def pooled_source(path: str, source: str) -> str:
+    """A source's name among several data sets' (:func:`pooled_dataset`): prefixed with its folder's name."""
+    return f"{Path(path).resolve().name}/{source}"
+
+
 def pooled_dataset(paths: list[str]):
     """One dataset of the images of several dataset folders.
 
@@ -263,8 +268,7 @@ def pooled_dataset(paths: list[str]):
         return sets[0]
     items, cats = [], []
     for path, ds in zip(paths, sets):
-        tag = Path(path).resolve().name
-        items += [dataclasses.replace(it, source=f"{tag}/{it.source}") for it in ds]
+        items += [dataclasses.replace(it, source=pooled_source(path, it.source)) for it in ds]
         cats += [c for c in ds.categories if c not in cats]
     layouts = {ds.layout for ds in sets}
     return LabelledDataset(sets[0].root, layouts.pop() if len(layouts) == 1 else "mixed", cats, items)

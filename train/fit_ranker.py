@@ -93,6 +93,7 @@ def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | No
     from polenet import Detector
     from polenet.data.dataset import fold_of, load_dataset
     from polenet.evaluate.matching import box_iou_matrix
+    from polenet.train.datamodule import pooled_source
 
     dets = [Detector.load(m, ranker=None) for m in (fold_models or (model,))]
     for det in dets:
@@ -104,7 +105,7 @@ def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | No
     for path in datasets:
         ds = load_dataset(path)
         for item in ds:
-            source = f"{Path(path).resolve().name}/{item.source}" if len(datasets) > 1 else item.source
+            source = pooled_source(path, item.source) if len(datasets) > 1 else item.source
             det = dets[fold_of(source, len(dets))] if fold_models else dets[0]
             o, wl, p, gt = photo_proposals(det, ranker, item)
             if len(p.boxes) and len(gt):
@@ -594,9 +595,14 @@ def patch_rankers_of(path: str) -> tuple[list, "Ranker", dict, int | None]:
         raise InputError(path, "its ranker is not a convolutional one (fit_ranker --patches)")
     nets = []
     for q in prefixes:
-        mean = w.get(f"{q}mean", w.get("members.0.mean", w.get("mean")))
-        std = w.get(f"{q}std", w.get("members.0.std", w.get("std")))
-        head0, head2 = w.get(f"{q}head.0.weight"), w.get(f"{q}head.2.weight")
+        # the exporter keeps one copy of equal tensors (the input normalisation, a frozen backbone's
+        # weights, in every member): another member's stands in for one this member lacks
+        mine = {k[len(q):]: v for k, v in w.items() if k.startswith(q)}
+        for k, v in w.items():
+            if (m := re.fullmatch(r"members\.\d+\.(.+)", k)) or k in ("mean", "std"):
+                mine.setdefault(m[1] if m else k, v)
+        mean, std = mine.get("mean"), mine.get("std")
+        head0, head2 = w.get(f"{q}head.0.weight"), w.get(f"{q}head.2.weight")  # each member's own
         if mean is None or std is None or head0 is None or head2 is None:
             raise InputError(path, f"its ranker branch lacks the weights of member {q or 'cnn'!r}")
         r = len(mean)
@@ -605,11 +611,6 @@ def patch_rankers_of(path: str) -> tuple[list, "Ranker", dict, int | None]:
         spatial = ranker.patch_size if cells > 1 and width in (64 * cells, 176 * cells) else 0
         net = patch_ranker(r, mean, std, regress=head2.shape[0] == 5, spatial=spatial, backbone=backbone)
         state = net.state_dict()
-        # the exporter keeps one copy of equal tensors (a frozen backbone's, in every member): another
-        # member's stands in for one this member lacks
-        mine = {re.sub(r"^members\.\d+\.", "", k): v for k, v in w.items() if q and k.startswith("members.")}
-        mine = {k: v for k, v in mine.items() if f"{q}{k}" not in w} | {k[len(q):]: v for k, v in w.items()
-                                                                        if k.startswith(q)}
         mine = unfold_batch_norms(mine, state, net)
         try:
             for k in state:

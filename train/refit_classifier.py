@@ -187,7 +187,7 @@ def refit_classifier(checkpoint: str, data: str, out: str, steps: int = 3000, lr
 
 
 def calibrate_threshold(checkpoint: str, data: str, out: str, rule: str = "box", val_fraction: float = 0.2,
-                        seed: int = 0) -> dict:
+                        seed: int = 0, fold: str | None = None) -> dict:
     """Only the decision threshold of ``checkpoint``: the one of best segment F1 on the validation split
     (by source, as training splits it), the segments' targets by ``rule`` (:func:`polenet.train.module.segment_targets`);
     nothing else changes. Writes ``out`` (training format, atomic). Returns the figures.
@@ -207,7 +207,8 @@ def calibrate_threshold(checkpoint: str, data: str, out: str, rule: str = "box",
     net, _ = load_perception(checkpoint)
     net.eval()
     dm = PoleDataModule(data=data, max_side=ckpt.get("polenet", {}).get("max_side"), crop_width=None, batch_size=4,
-                        val_fraction=val_fraction, seed=seed, exposure=ckpt.get("polenet", {}).get("exposure"))
+                        val_fraction=val_fraction, seed=seed, exposure=ckpt.get("polenet", {}).get("exposure"),
+                        fold=fold)
     dm.setup()
     xv, yv = _segments(net, dm.val_dataloader(), rule)
     if not len(yv) or not yv.any():
@@ -254,10 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fold", default=None, metavar="k/K",
                    help="leave out fold k of K of --data (by photo; as the training's data.fold)")
     args = p.parse_args(argv)
+    if args.threshold_only and args.pixel_threshold is not None:
+        p.error("--threshold-only changes nothing but the decision threshold: not with --pixel-threshold")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         if args.threshold_only:
-            print(calibrate_threshold(args.checkpoint, args.data, args.out, rule=args.segment_target))
+            print(calibrate_threshold(args.checkpoint, args.data, args.out, rule=args.segment_target, fold=args.fold))
             return 0
         print(refit_classifier(args.checkpoint, args.data, args.out, steps=args.steps,
                                calibrate_pixels=not args.no_pixel_threshold, pixel_score=args.pixel_score,
