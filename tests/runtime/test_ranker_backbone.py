@@ -99,3 +99,40 @@ def test_a_backbone_ranker_and_an_ensemble_of_them_come_back_from_their_files(tm
             got = m(torch.from_numpy(x), torch.from_numpy(p))
             np.testing.assert_allclose(got[0].numpy(), want[0].numpy(), atol=1e-4)
             np.testing.assert_allclose(got[1].numpy(), want[1].numpy(), atol=1e-4)
+
+
+def test_pooled_standardised_backbone_features_fit_export_and_come_back(tmp_path):
+    """``backbone_side``: the colours resized for the encoder, its cells averaged, the 112 features
+    standardised on the training patches (mean 0, spread 1 there); the file's branch equals the torch
+    network in onnxruntime and comes back from the file with its standardisation."""
+    from polenet.train.fit_ranker import add_branch, fit_patches, patch_branch_proto, patch_rankers_of
+
+    rng = np.random.default_rng(3)
+    items, held = _items(rng, 30), _items(rng, 6)
+    net, ep, n_iou, ap, f1, thr = fit_patches(items, held, seed=0, regress=True, spatial=True,
+                                              backbone="efficientnet-lite0", backbone_side=64)
+    assert net.backbone_side == 64 and net.head[0].in_features == 64 * 4 + 112 + len(feature_names())
+    p = torch.from_numpy(np.concatenate([it["patches"] for it in items]))
+    with torch.no_grad():
+        z = net.image_features(p)
+    assert z.shape == (len(p), 112)
+    assert float(z.mean(0).abs().max()) < 0.5 and 0.5 < float(z.std(0).median()) < 1.5
+    assert float(net.img_std.min()) > 0 and ap > 0.9
+    src = OnnxModel.load("photos")
+    out = tmp_path / "pooled.onnx"
+    r = len(feature_names())
+    add_branch(Path(src.path), out, None, None, _ranker(), {"source_sha256": src.sha256, "backbone_side": 64},
+               sub=patch_branch_proto(net, r, 32))
+    x = rng.normal(size=(4, r)).astype(np.float32)
+    q = rng.integers(0, 256, (4, 5, 32, 32)).astype(np.uint8)
+    with torch.no_grad():
+        want = net(torch.from_numpy(x), torch.from_numpy(q))
+    s, d = ranker_scores(OnnxModel.load(str(out)), x, q, boxes=True)
+    np.testing.assert_allclose(s, want[0].numpy(), atol=1e-4)
+    np.testing.assert_allclose(d, want[1].numpy(), atol=1e-4)
+    (back,), _, info, _ = patch_rankers_of(out)
+    assert back.backbone_side == 64 and info["backbone_side"] == 64
+    torch.testing.assert_close(back.img_mean, net.img_mean)
+    with torch.no_grad():
+        got = back(torch.from_numpy(x), torch.from_numpy(q))
+    np.testing.assert_allclose(got[0].numpy(), want[0].numpy(), atol=1e-4)
