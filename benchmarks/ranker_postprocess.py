@@ -11,6 +11,8 @@ of every proposal's mirrored patch); the variants then re-run only what follows 
 - ``soft-NMS``: Bodla et al. 2017, each box's score decayed by ``exp(-IoU^2 / sigma)`` (Gaussian) or
   ``1 - IoU`` above 0.3 (linear) with every higher-scored kept box instead of removing it, kept down
   to 0.01, then painted;
+- ``vote X``: after NMS, each kept box replaced by the score-weighted mean of every box (its own and
+  those it suppressed) at IoU >= ``X`` with it (box voting, Gidaris & Komodakis 2015), the score kept;
 - ``contain X``: after NMS, also a box that lies for more than ``X`` of its area inside a higher-scored
   kept box is dropped (fragments of one pole).
 
@@ -32,12 +34,16 @@ from polenet.data.dataset import load_dataset
 from polenet.evaluate import metrics as M
 from polenet.evaluate.matching import box_iou_matrix, match_detections
 from polenet.runtime.ranker import nms, paint, patches, ranker_scores, refine_boxes
+from polenet.runtime.ranker import soft_nms as runtime_soft_nms
 from polenet.train.fit_ranker import photo_proposals
 
 
 def soft_nms(boxes: np.ndarray, scores: np.ndarray, sigma: float = 0.5, floor: float = 0.01,
              linear: bool = False, over: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
-    """Soft-NMS: indices kept (best first) and the decayed scores."""
+    """Soft-NMS: indices kept (best first) and the decayed scores (the Gaussian form is the runtime's,
+    :func:`polenet.runtime.ranker.soft_nms`)."""
+    if not linear:
+        return runtime_soft_nms(boxes, scores, sigma, floor)
     s = np.asarray(scores, np.float64).copy()
     ious = box_iou_matrix(boxes, boxes)
     alive = np.ones(len(s), bool)
@@ -48,9 +54,19 @@ def soft_nms(boxes: np.ndarray, scores: np.ndarray, sigma: float = 0.5, floor: f
             break
         keep.append(i)
         alive[i] = False
-        decay = np.where(ious[i] > over, 1.0 - ious[i], 1.0) if linear else np.exp(-ious[i] ** 2 / sigma)
+        decay = np.where(ious[i] > over, 1.0 - ious[i], 1.0)
         s = np.where(alive, s * decay, s)
     return np.array(keep, np.int64), s
+
+
+def vote_boxes(boxes: np.ndarray, scores: np.ndarray, idx: np.ndarray, iou: float) -> np.ndarray:
+    """Box voting: each box ``boxes[idx]`` replaced by the ``scores``-weighted mean of all ``boxes`` at
+    IoU >= ``iou`` with it (itself included)."""
+    b = np.asarray(boxes, np.float64)
+    near = box_iou_matrix(b[idx], b) >= iou
+    near[np.arange(len(idx)), idx] = True
+    w = near * np.asarray(scores, np.float64)[None, :]
+    return (w @ b) / np.maximum(w.sum(1, keepdims=True), 1e-12)
 
 
 def _inside_share(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -85,7 +101,8 @@ def collect(det: Detector, dataset: str) -> list[dict]:
 
 
 def score(recs: list[dict], min_area: int, nms_iou: float, mirror: str = "", soft: dict | None = None,
-          contain: float | None = None, do_paint: bool = True) -> tuple[float, float, float, int]:
+          contain: float | None = None, do_paint: bool = True, vote: float | None = None
+          ) -> tuple[float, float, float, int]:
     """AP50, best F1, its threshold and the number of reported boxes of one variant."""
     S, T, n_gt = [], [], 0
     for rec in recs:
@@ -114,7 +131,10 @@ def score(recs: list[dict], min_area: int, nms_iou: float, mirror: str = "", sof
             _, _, sc, idx = paint(p, keep, s, min_area, which=True)
         else:
             idx, sc = keep, s[keep]
-        m = match_detections(list(sc), b[idx].reshape(-1, 4), gt)
+        out = b[idx].reshape(-1, 4)
+        if vote is not None and len(idx):
+            out = vote_boxes(b, s, idx, vote)
+        m = match_detections(list(sc), out, gt)
         S += list(sc)
         T += list(m.pred_to_gt >= 0)
     S, T = np.array(S), np.array(T, bool)
@@ -142,6 +162,7 @@ def main() -> None:
     variants += [(f"soft-NMS gaussian {g:g}", {"soft": {"sigma": g}}) for g in (0.3, 0.5, 1.0)]
     variants += [("soft-NMS linear 0.3", {"soft": {"linear": True}})]
     variants += [(f"contain {c:g}", {"contain": c}) for c in (0.7, 0.9)]
+    variants += [(f"vote {v:g}", {"vote": v}) for v in (0.5, 0.6, 0.7, 0.8)]
     print(f"{args.dataset}: {sum(len(x['gt']) for x in recs)} labelled poles in {len(recs)} images, model "
           f"{args.model} (ranker NMS IoU {n:g})")
     for name, kw in variants:

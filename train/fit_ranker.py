@@ -29,7 +29,8 @@ saw it, so that the ranker learns on candidates like those of photos the network
 its held-out fifth reads like new photos. The ranker is grafted onto MODEL (the network trained on all).
 
 ``--patch-backbone NAME``: the convolutional ranker also reads each patch's colours through a frozen
-ImageNet-trained EfficientNet-Lite0 encoder (:func:`patch_ranker`).
+ImageNet-trained EfficientNet-Lite0 encoder (:func:`patch_ranker`); with ``--backbone-side PX`` the
+colours are resized to PX for it and its features averaged over the patch and standardised.
 
     python -m polenet.train.fit_ranker photos --data ../shared/data/poles-real/train --out photos-ranked.onnx [--patches 48]
 """
@@ -47,12 +48,14 @@ import numpy as np
 
 from polenet.errors import InputError
 from polenet.runtime.ranker import (MAX_DELTA, Ranker, box_deltas, feature_names, make_proposals, nms, patches,
-                                    refine_boxes)
+                                    refine_boxes, soft_nms)
 
 log = logging.getLogger(__name__)
 
 EPOCHS = (10, 20, 40, 80, 160)
 NMS_IOUS = (0.3, 0.5, 0.7)
+#: the Gaussian soft-NMS sigmas ``--soft-nms`` tries against the chosen greedy NMS on the held-out fifth
+SOFT_SIGMAS = (0.3, 0.5, 1.0)
 
 
 def _relative(path, root) -> str:
@@ -192,9 +195,12 @@ def cached_collect(model: str, model_sha256: str, datasets: list[str], ranker: R
     return items
 
 
-def average_precision(items: list[dict], key: str, nms_iou: float, boxes: str = "boxes") -> tuple[float, float, float]:
+def average_precision(items: list[dict], key: str, nms_iou: float, boxes: str = "boxes", soft: float = 0.0
+                      ) -> tuple[float, float, float]:
     """AP50 (COCO interpolation, the evaluation's greedy matching) of the scores ``key`` and the boxes
-    ``boxes`` after suppression, and the best F1 with its threshold."""
+    ``boxes`` after suppression (greedy NMS at ``nms_iou``, or with ``soft`` > 0 Gaussian soft-NMS of that
+    sigma and its decayed scores, as :func:`polenet.runtime.ranker.suppress` does), and the best F1 with
+    its threshold."""
     from polenet.evaluate import metrics as M
     from polenet.evaluate.matching import match_detections
 
@@ -202,9 +208,13 @@ def average_precision(items: list[dict], key: str, nms_iou: float, boxes: str = 
     for it in items:
         n_gt += len(it["gt"])
         b = it.get(boxes, it["boxes"])
-        keep = nms(b, it[key], nms_iou)
-        m = match_detections(it[key][keep], b[keep].reshape(-1, 4), it["gt"])
-        scores += list(it[key][keep])
+        sc = it[key]
+        if soft:
+            keep, sc = soft_nms(b, sc, soft)
+        else:
+            keep = nms(b, sc, nms_iou)
+        m = match_detections(sc[keep], b[keep].reshape(-1, 4), it["gt"])
+        scores += list(sc[keep])
         tps += list(m.pred_to_gt >= 0)
     s, t = np.array(scores), np.array(tps, bool)
     order = np.argsort(-s, kind="stable")
@@ -232,6 +242,19 @@ def _best_nms(held: list[dict], what: str, best: tuple | None, *extra) -> tuple:
         log.info("%s, NMS %.1f: held-out AP50 %.3f, best F1 %.3f at %.3f", what, n_iou, a, f1, thr)
         if best is None or a > best[0]:
             best = (a, f1, thr, n_iou, *extra)
+    return best
+
+
+def _best_soft(held: list[dict], what: str, a: float) -> tuple | None:
+    """``--soft-nms``: score ``held``'s ``rank`` with Gaussian soft-NMS at every sigma of
+    :data:`SOFT_SIGMAS`; the best (AP50, F1, threshold, sigma) where it beats the greedy NMS's AP50 ``a``,
+    else None."""
+    best = None
+    for sigma in SOFT_SIGMAS:
+        sa, sf1, sthr = average_precision(held, "rank", 0.5, "rank_boxes", soft=sigma)
+        log.info("%s, soft-NMS sigma %.1f: held-out AP50 %.3f, best F1 %.3f at %.3f", what, sigma, sa, sf1, sthr)
+        if sa > (a if best is None else best[0]):
+            best = (sa, sf1, sthr, sigma)
     return best
 
 
@@ -844,6 +867,9 @@ def main(argv: list[str] | None = None) -> int:
                          "more; each fitted by this tool on MODEL with the same proposal and patch settings and "
                          "working size, which are read from them) as one ensemble: their mean score and box "
                          "moves, its NMS IoU and threshold chosen on the held-out fifth again")
+    ap.add_argument("--soft-nms", action="store_true",
+                    help="with --patches or --join: also try Gaussian soft-NMS (sigmas 0.3, 0.5, 1) on the held-out "
+                         "fifth and store it in the file where it beats the greedy NMS there")
     ap.add_argument("--mirror", action="store_true",
                     help="the convolutional ranker also scores every patch mirrored left-right and reports the "
                          "mean of both views (score and box moves; twice the ranker's work at run time); with "
@@ -860,6 +886,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.join and (len(args.join) < 2 - args.mirror or fitting):
         ap.error("--join takes two or more files (one with --mirror) and reads the ranker's settings from them"
                  + (f"; without {', '.join(fitting)}" if fitting else f", got {len(args.join)}"))
+    if args.soft_nms and not (args.patches or args.join):
+        ap.error("--soft-nms needs --patches or --join")
     if args.mirror and not (args.patches or args.join):
         ap.error("--mirror needs --patches or --join")
     try:
@@ -909,13 +937,19 @@ def main(argv: list[str] | None = None) -> int:
                 a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(fits)} (seeds {args.seed}..)"
                                               + (", mirrored views" if args.mirror else ""), None)
                 log.info("members' held-out AP50: %s", ", ".join(f"{f[3]:.3f}" for f in fits))
+            sigma = 0.0
+            if args.soft_nms:
+                if len(fits) == 1 and not args.mirror:
+                    score_held(net, held)  # the chosen state's scores, as the ensemble's above
+                if (soft := _best_soft(held, "patch ranker", a)) is not None:
+                    a, f1, thr, sigma = soft
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
-                            args.patches, args.patch_context, args.regress, scales)
+                            args.patches, args.patch_context, args.regress, scales, sigma)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
                 "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target,
                 "cosine": args.cosine, "mirror": args.mirror, "prob_jitter": args.prob_jitter,
-                "patch_backbone": args.patch_backbone, "backbone_side": args.backbone_side}
+                "patch_backbone": args.patch_backbone, "backbone_side": args.backbone_side, "soft_nms": sigma}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                        sub=patch_branch_proto(net, len(feature_names()), args.patches), work_side=args.work_side)
             return _report(args, info, base, a, ranker, n_iou)
@@ -977,7 +1011,7 @@ def join(args, src) -> int:
             own = own or network_digest(src.path)
             if network_digest(f) != own:
                 raise InputError(f, f"its ranker was fitted on another network than {args.model}'s")
-        rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5)
+        rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5, soft_sigma=0.0)
         if probe is not None and (rk, ws) != (probe, work_side):
             raise InputError(f, f"its proposal or patch settings or working size differ from {args.join[0]}'s")
         probe, work_side = rk, ws
@@ -989,11 +1023,14 @@ def join(args, src) -> int:
     score_held(net, held)
     a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(nets)} joined" + (", mirrored views" if args.mirror else ""),
                                   None)
-    ranker = dataclasses.replace(probe, nms_iou=n_iou, threshold=float(np.clip(thr, 0.01, 0.99)))
+    sigma = 0.0
+    if args.soft_nms and (soft := _best_soft(held, f"ensemble of {len(nets)} joined", a)) is not None:
+        a, f1, thr, sigma = soft
+    ranker = dataclasses.replace(probe, nms_iou=n_iou, threshold=float(np.clip(thr, 0.01, 0.99)), soft_sigma=sigma)
     info = _info(args, items, held, fit_items, [i.get("epochs") for i in infos], a, f1, base, src) | {
         "joined": list(args.join), "ensemble": len(nets), "mirror": args.mirror,
         "members": [{k: i.get(k) for k in ("seed", "epochs", "held_out_ap50")} for i in infos],
-        "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side}
+        "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side, "soft_nms": sigma}
     del info["seed"]  # the members' own, above: this command fitted nothing
     add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                sub=patch_branch_proto(net, len(feature_names()), probe.patch_size), work_side=work_side)
@@ -1012,7 +1049,8 @@ def _info(args, items, held, fit_items, ep, a, f1, base, src) -> dict:
 def _report(args, info, base, a, ranker, n_iou) -> int:
     print(json.dumps(info))
     print(f"wrote {args.out}: held-out AP50 {base[0]:.3f} (the model's score) -> {a:.3f} (the ranker), "
-          f"threshold {ranker.threshold:.3f}, NMS IoU {n_iou}")
+          f"threshold {ranker.threshold:.3f}, " + (f"soft-NMS sigma {ranker.soft_sigma:g}" if ranker.soft_sigma
+                                                     else f"NMS IoU {n_iou}"))
     return 0
 
 

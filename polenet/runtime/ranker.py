@@ -27,7 +27,7 @@ from polenet.runtime.features import (FEATURE_NAMES, PIXEL_SCORE, keep_segments,
                                       segment_features)
 
 __all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
-           "ranker_scores", "rank", "refine_boxes", "box_deltas", "score_proposals", "suppress"]
+           "ranker_scores", "rank", "refine_boxes", "box_deltas", "score_proposals", "soft_nms", "suppress"]
 
 #: a regressed box edge moves by at most this many of the proposal's width / height
 MAX_DELTA = 3.0
@@ -56,8 +56,13 @@ class Ranker:
     #: the model also run at these fractions of its working size, those proposals brought to the working
     #: size beside its own (:func:`make_proposals`' ``extra``): poles of other sizes resolved
     scales: tuple[float, ...] = ()
+    #: suppression: 0 for greedy NMS at ``nms_iou``; > 0 for Gaussian soft-NMS (Bodla et al. 2017) of
+    #: this sigma instead (:func:`soft_nms`: overlapping boxes' scores decayed, not removed)
+    soft_sigma: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= self.soft_sigma <= 10.0:
+            raise ValueError(f"ranker soft_sigma must be in [0, 10] (0: greedy NMS), got {self.soft_sigma}")
         for f in self.scales:
             if not (0.1 <= f <= 4.0) or abs(f - 1.0) < 1e-6:
                 raise ValueError(f"ranker scales must be in [0.1, 4] and not 1, got {f}")
@@ -82,7 +87,7 @@ class Ranker:
         return cls(tuple(float(t) for t in d["cuts"]), tuple(float(t) for t in d["prob_cuts"]),
                    float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]), int(d.get("patch_size", 0)),
                    float(d.get("patch_context", 0.15)), bool(d.get("regress", False)),
-                   tuple(float(f) for f in d.get("scales", ())))
+                   tuple(float(f) for f in d.get("scales", ())), float(d.get("soft_sigma", 0.0)))
 
     def to_json(self) -> str:
         d = {"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
@@ -92,6 +97,8 @@ class Ranker:
             d["regress"] = True
         if self.scales:
             d["scales"] = list(self.scales)
+        if self.soft_sigma:  # (older files and runtimes: no key, greedy NMS)
+            d["soft_sigma"] = self.soft_sigma
         return json.dumps(d)
 
 
@@ -197,6 +204,33 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
             keep.append(i)
             gone |= ious[i] > iou
     return np.array(keep, np.int64)
+
+
+#: soft-NMS stops once the best remaining (decayed) score is below this
+SOFT_FLOOR = 0.01
+
+
+def soft_nms(boxes: np.ndarray, scores: np.ndarray, sigma: float, floor: float = SOFT_FLOOR
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian soft-NMS (Bodla et al. 2017): take the best remaining box, decay every other remaining
+    box's score by ``exp(-IoU^2 / sigma)`` with it, repeat until the best remaining score is below
+    ``floor``. Returns the indices taken (best first) and all the boxes' scores after the decay."""
+    from polenet.evaluate.matching import box_iou_matrix
+
+    s = np.asarray(scores, np.float64).copy()
+    if not len(s):
+        return np.zeros(0, np.int64), s
+    ious = box_iou_matrix(boxes, boxes)
+    alive = np.ones(len(s), bool)
+    keep = []
+    while alive.any():
+        i = int(np.argmax(np.where(alive, s, -1.0)))
+        if s[i] < floor:
+            break
+        keep.append(i)
+        alive[i] = False
+        s = np.where(alive, s * np.exp(-ious[i] ** 2 / sigma), s)
+    return np.array(keep, np.int64), s
 
 
 def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int, which: bool = False
@@ -312,10 +346,15 @@ def score_proposals(model, ranker: Ranker, props: Proposals, pole_prob: np.ndarr
 
 def suppress(props: Proposals, scores: np.ndarray, boxes: np.ndarray, ranker: Ranker, min_area: int
              ) -> tuple[np.ndarray, ...]:
-    """The ranker's last step on scored proposals: :func:`nms` at ``ranker.nms_iou`` on ``boxes`` (the
-    proposals' own, or a regressing ranker's moved ones), then :func:`paint`. Returns the NMS survivors'
-    indices and :func:`paint`'s ``labels``, ``stats``, ``scores`` and proposal index of each label."""
-    keep = nms(boxes, scores, ranker.nms_iou)
+    """The ranker's last step on scored proposals: :func:`nms` at ``ranker.nms_iou`` (or, where the
+    ranker says so, :func:`soft_nms` of ``ranker.soft_sigma``, whose decayed scores are the reported ones)
+    on ``boxes`` (the proposals' own, or a regressing ranker's moved ones), then :func:`paint`. Returns
+    the survivors' indices and :func:`paint`'s ``labels``, ``stats``, ``scores`` and proposal index of
+    each label."""
+    if ranker.soft_sigma:
+        keep, scores = soft_nms(boxes, scores, ranker.soft_sigma)
+    else:
+        keep = nms(boxes, scores, ranker.nms_iou)
     return (keep,) + paint(props, keep, scores, min_area, which=True)
 
 

@@ -51,6 +51,37 @@ def test_nms_keeps_the_best_of_overlapping_boxes():
     assert len(nms(np.zeros((0, 4)), np.zeros(0), 0.5)) == 0
 
 
+def test_soft_nms_decays_overlapping_scores_instead_of_removing_them():
+    from polenet.evaluate.matching import box_iou_matrix
+    from polenet.runtime.ranker import soft_nms, suppress
+
+    boxes = np.array([[0, 0, 10, 100], [1, 0, 11, 100], [50, 0, 60, 100], [0, 0, 10, 40]], float)
+    scores = np.array([0.5, 0.9, 0.3, 0.2])
+    iou = box_iou_matrix(boxes, boxes)
+    keep, s = soft_nms(boxes, scores, 0.5)
+    assert keep[0] == 1 and s[1] == 0.9 and s[2] == 0.3  # the best, and a box nothing overlaps, unchanged
+    # box 3 (inside box 1) decayed by box 1 alone, and taken before box 0, which both decay: not removed
+    assert s[3] == pytest.approx(0.2 * np.exp(-iou[3, 1] ** 2 / 0.5))
+    assert s[0] == pytest.approx(0.5 * np.exp(-iou[0, 1] ** 2 / 0.5) * np.exp(-iou[0, 3] ** 2 / 0.5))
+    assert list(keep) == [1, 2, 3, 0]
+    keep, s = soft_nms(boxes, scores, 0.5, floor=0.25)  # stops below the floor
+    assert list(keep) == [1, 2]
+    assert len(soft_nms(np.zeros((0, 4)), np.zeros(0), 0.5)[0]) == 0
+    r = _ranker(soft_sigma=0.5)
+    assert Ranker.from_metadata(r.to_json()) == r and "soft_sigma" not in _ranker().to_json()
+    with pytest.raises(ValueError, match="soft_sigma"):
+        _ranker(soft_sigma=-1.0)
+    lab = np.zeros((100, 60), np.int32)
+    for k, (x0, y0, x1, y1) in enumerate(boxes.astype(int)):
+        lab[y0:y1, x0:x1][lab[y0:y1, x0:x1] == 0] = k + 1
+    props = Proposals([lab], np.zeros(4, int), np.arange(1, 5), boxes, np.zeros((4, len(feature_names())), np.float32),
+                      scores)
+    keep, labels, stats, painted, index = suppress(props, scores, boxes, r, min_area=1)
+    assert set(keep) == {0, 1, 2, 3}  # greedy NMS at 0.5 would have removed box 0
+    np.testing.assert_allclose(painted, soft_nms(boxes, scores, 0.5)[1][index])
+    assert list(suppress(props, scores, boxes, _ranker(), min_area=1)[0]) == [1, 2, 3]
+
+
 def test_paint_gives_shared_pixels_to_the_higher_score():
     big = np.zeros((60, 40), np.int32)
     big[5:55, 5:30] = 1                     # a pole joined to a blob
@@ -682,6 +713,13 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
     got = Ranker.from_metadata(model.metadata["ranker"])
     assert (got.patch_size, got.regress, got.prob_cuts) == (16, True, (0.5,))
     assert len(patch_rankers_of(out)[0]) == 2  # a joined file is itself a member of a later join
+    soft = tmp_path / "soft.onnx"  # --soft-nms: chosen on the held-out fifth only where it beats greedy NMS there
+    assert main(base[:-1] + [str(soft), "--join", str(files[0]), "--join", str(files[1]), "--soft-nms"]) == 0
+    sm = OnnxModel.load(str(soft))
+    sigma = sm.metadata["ranker_fit"]["soft_nms"]
+    assert Ranker.from_metadata(sm.metadata["ranker"]).soft_sigma == sigma and sigma in (0.0, 0.3, 0.5, 1.0)
+    assert "soft-NMS sigma" in capsys.readouterr().err
+    assert patch_rankers_of(soft)[1].soft_sigma == sigma
     assert main(base + ["--join", str(files[1]), "--mirror"]) == 0  # one file, both views of each patch
     model = OnnxModel.load(str(out))
     assert model.metadata["ranker_fit"]["mirror"] is True
