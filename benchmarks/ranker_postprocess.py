@@ -40,23 +40,9 @@ from polenet.train.fit_ranker import photo_proposals
 
 def soft_nms(boxes: np.ndarray, scores: np.ndarray, sigma: float = 0.5, floor: float = 0.01,
              linear: bool = False, over: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
-    """Soft-NMS: indices kept (best first) and the decayed scores (the Gaussian form is the runtime's,
-    :func:`polenet.runtime.ranker.soft_nms`)."""
-    if not linear:
-        return runtime_soft_nms(boxes, scores, sigma, floor)
-    s = np.asarray(scores, np.float64).copy()
-    ious = box_iou_matrix(boxes, boxes)
-    alive = np.ones(len(s), bool)
-    keep = []
-    while alive.any():
-        i = int(np.argmax(np.where(alive, s, -1.0)))
-        if s[i] < floor:
-            break
-        keep.append(i)
-        alive[i] = False
-        decay = np.where(ious[i] > over, 1.0 - ious[i], 1.0)
-        s = np.where(alive, s * decay, s)
-    return np.array(keep, np.int64), s
+    """Soft-NMS, Gaussian or linear above ``over`` (:func:`polenet.runtime.ranker.soft_nms`): indices kept
+    (best first) and the decayed scores."""
+    return runtime_soft_nms(boxes, scores, sigma, floor, linear=over if linear else 0.0)
 
 
 def vote_boxes(boxes: np.ndarray, scores: np.ndarray, idx: np.ndarray, iou: float) -> np.ndarray:

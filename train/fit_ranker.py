@@ -866,7 +866,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="instead of fitting, join the convolutional rankers of these files (repeat it, two or "
                          "more; each fitted by this tool on MODEL with the same proposal and patch settings and "
                          "working size, which are read from them) as one ensemble: their mean score and box "
-                         "moves, its NMS IoU and threshold chosen on the held-out fifth again")
+                         "moves, its NMS IoU and threshold chosen on the held-out fifth again (one file with "
+                         "--mirror or --soft-nms: its suppression and threshold chosen again)")
     ap.add_argument("--soft-nms", action="store_true",
                     help="with --patches or --join: also try Gaussian soft-NMS (sigmas 0.3, 0.5, 1) on the held-out "
                          "fifth and store it in the file where it beats the greedy NMS there")
@@ -883,8 +884,9 @@ def main(argv: list[str] | None = None) -> int:
                                ("--iou-target", args.iou_target), ("--cosine", args.cosine),
                                ("--cuts", args.cuts != ap.get_default("cuts")),
                                ("--prob-cuts", args.prob_cuts != ap.get_default("prob_cuts"))) if on]
-    if args.join and (len(args.join) < 2 - args.mirror or fitting):
-        ap.error("--join takes two or more files (one with --mirror) and reads the ranker's settings from them"
+    if args.join and (len(args.join) < 2 - (args.mirror or args.soft_nms) or fitting):
+        ap.error("--join takes two or more files (one with --mirror or --soft-nms) and reads the ranker's settings "
+                 "from them"
                  + (f"; without {', '.join(fitting)}" if fitting else f", got {len(args.join)}"))
     if args.soft_nms and not (args.patches or args.join):
         ap.error("--soft-nms needs --patches or --join")

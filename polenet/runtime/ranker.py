@@ -210,11 +210,12 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
 SOFT_FLOOR = 0.01
 
 
-def soft_nms(boxes: np.ndarray, scores: np.ndarray, sigma: float, floor: float = SOFT_FLOOR
+def soft_nms(boxes: np.ndarray, scores: np.ndarray, sigma: float, floor: float = SOFT_FLOOR, linear: float = 0.0
              ) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian soft-NMS (Bodla et al. 2017): take the best remaining box, decay every other remaining
     box's score by ``exp(-IoU^2 / sigma)`` with it, repeat until the best remaining score is below
-    ``floor``. Returns the indices taken (best first) and all the boxes' scores after the decay."""
+    ``floor``. Returns the indices taken (best first) and all the boxes' scores after the decay. With
+    ``linear`` > 0 the paper's linear form instead: ``1 - IoU`` where the IoU is above ``linear``."""
     from polenet.evaluate.matching import box_iou_matrix
 
     s = np.asarray(scores, np.float64).copy()
@@ -229,7 +230,8 @@ def soft_nms(boxes: np.ndarray, scores: np.ndarray, sigma: float, floor: float =
             break
         keep.append(i)
         alive[i] = False
-        s = np.where(alive, s * np.exp(-ious[i] ** 2 / sigma), s)
+        decay = np.where(ious[i] > linear, 1.0 - ious[i], 1.0) if linear else np.exp(-ious[i] ** 2 / sigma)
+        s = np.where(alive, s * decay, s)
     return np.array(keep, np.int64), s
 
 

@@ -64,6 +64,8 @@ def test_soft_nms_decays_overlapping_scores_instead_of_removing_them():
     assert s[3] == pytest.approx(0.2 * np.exp(-iou[3, 1] ** 2 / 0.5))
     assert s[0] == pytest.approx(0.5 * np.exp(-iou[0, 1] ** 2 / 0.5) * np.exp(-iou[0, 3] ** 2 / 0.5))
     assert list(keep) == [1, 2, 3, 0]
+    _, s = soft_nms(boxes, scores, 0.5, linear=0.3)  # the linear form: 1 - IoU above 0.3
+    assert s[3] == pytest.approx(0.2 * (1 - iou[3, 1])) and s[0] == pytest.approx(0.5 * (1 - iou[0, 1]) * (1 - iou[0, 3]))
     keep, s = soft_nms(boxes, scores, 0.5, floor=0.25)  # stops below the floor
     assert list(keep) == [1, 2]
     assert len(soft_nms(np.zeros((0, 4)), np.zeros(0), 0.5)[0]) == 0
