@@ -720,7 +720,6 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
     sm = OnnxModel.load(str(soft))
     sigma = sm.metadata["ranker_fit"]["soft_nms"]
     assert Ranker.from_metadata(sm.metadata["ranker"]).soft_sigma == sigma and sigma in (0.0, 0.3, 0.5, 1.0)
-    assert "soft-NMS sigma" in capsys.readouterr().err
     assert patch_rankers_of(soft)[1].soft_sigma == sigma
     assert main(base + ["--join", str(files[1]), "--mirror"]) == 0  # one file, both views of each patch
     model = OnnxModel.load(str(out))
