@@ -47,8 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from polenet.errors import InputError
-from polenet.runtime.ranker import (MAX_DELTA, Ranker, box_deltas, feature_names, make_proposals, nms, patches,
-                                    refine_boxes, soft_nms)
+from polenet.runtime.ranker import (MAX_DELTA, Ranker, box_deltas, feature_names, make_proposals, patches,
+                                    refine_boxes, suppression)
 
 log = logging.getLogger(__name__)
 
@@ -208,11 +208,7 @@ def average_precision(items: list[dict], key: str, nms_iou: float, boxes: str = 
     for it in items:
         n_gt += len(it["gt"])
         b = it.get(boxes, it["boxes"])
-        sc = it[key]
-        if soft:
-            keep, sc = soft_nms(b, sc, soft)
-        else:
-            keep = nms(b, sc, nms_iou)
+        keep, sc = suppression(b, it[key], nms_iou, soft)
         m = match_detections(sc[keep], b[keep].reshape(-1, 4), it["gt"])
         scores += list(sc[keep])
         tps += list(m.pred_to_gt >= 0)

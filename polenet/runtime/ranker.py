@@ -27,7 +27,8 @@ from polenet.runtime.features import (FEATURE_NAMES, PIXEL_SCORE, keep_segments,
                                       segment_features)
 
 __all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
-           "ranker_scores", "rank", "refine_boxes", "box_deltas", "score_proposals", "soft_nms", "suppress"]
+           "ranker_scores", "rank", "refine_boxes", "box_deltas", "score_proposals", "soft_nms", "suppress",
+           "suppression"]
 
 #: a regressed box edge moves by at most this many of the proposal's width / height
 MAX_DELTA = 3.0
@@ -353,11 +354,18 @@ def suppress(props: Proposals, scores: np.ndarray, boxes: np.ndarray, ranker: Ra
     on ``boxes`` (the proposals' own, or a regressing ranker's moved ones), then :func:`paint`. Returns
     the survivors' indices and :func:`paint`'s ``labels``, ``stats``, ``scores`` and proposal index of
     each label."""
-    if ranker.soft_sigma:
-        keep, scores = soft_nms(boxes, scores, ranker.soft_sigma)
-    else:
-        keep = nms(boxes, scores, ranker.nms_iou)
+    keep, scores = suppression(boxes, scores, ranker.nms_iou, ranker.soft_sigma)
     return (keep,) + paint(props, keep, scores, min_area, which=True)
+
+
+def suppression(boxes: np.ndarray, scores: np.ndarray, nms_iou: float, soft_sigma: float = 0.0
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The indices a ranker's suppression keeps (best first) and the scores it reports: :func:`nms` at
+    ``nms_iou`` and the scores as they are, or with ``soft_sigma`` > 0 :func:`soft_nms` and its decayed
+    scores (:func:`suppress` and the fit's held-out scoring both go through here)."""
+    if soft_sigma:
+        return soft_nms(boxes, scores, soft_sigma)
+    return nms(boxes, scores, nms_iou), np.asarray(scores)
 
 
 def patches(image: np.ndarray, white_level: float, pole_prob: np.ndarray, props: Proposals, size: int = 48,
