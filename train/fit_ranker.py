@@ -1012,6 +1012,9 @@ def join(args, src) -> int:
         rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5, soft_sigma=0.0)
         if probe is not None and (rk, ws) != (probe, work_side):
             raise InputError(f, f"its proposal or patch settings or working size differ from {args.join[0]}'s")
+        side = int(info.get("backbone_side") or 0)  # how patch_rankers_of rebuilds the members: one for all
+        if infos and side != int(infos[0].get("backbone_side") or 0):
+            raise InputError(f, f"its ranker's --backbone-side ({side}) differs from {args.join[0]}'s")
         probe, work_side = rk, ws
         nets += got
         infos.append(info)
@@ -1028,7 +1031,8 @@ def join(args, src) -> int:
     info = _info(args, items, held, fit_items, [i.get("epochs") for i in infos], a, f1, base, src) | {
         "joined": list(args.join), "ensemble": len(nets), "mirror": args.mirror,
         "members": [{k: i.get(k) for k in ("seed", "epochs", "held_out_ap50")} for i in infos],
-        "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side, "soft_nms": sigma}
+        "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side, "soft_nms": sigma,
+        "backbone_side": int(infos[0].get("backbone_side") or 0)}
     del info["seed"]  # the members' own, above: this command fitted nothing
     add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                sub=patch_branch_proto(net, len(feature_names()), probe.patch_size), work_side=work_side)

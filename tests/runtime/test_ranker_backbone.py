@@ -136,3 +136,17 @@ def test_pooled_standardised_backbone_features_fit_export_and_come_back(tmp_path
     with torch.no_grad():
         got = back(torch.from_numpy(x), torch.from_numpy(q))
     np.testing.assert_allclose(got[0].numpy(), want[0].numpy(), atol=1e-4)
+    # a join of it (one file, mirrored views) keeps the side, so that its members come back too
+    import shutil
+
+    from polenet.train.fit_ranker import main
+
+    data = tmp_path / "yolo"
+    shutil.copytree(Path(__file__).parents[1] / "data" / "fixtures" / "yolo", data)
+    shutil.copy(data / "images" / "street_02.png", data / "images" / "b.png")  # a photo the split holds out
+    shutil.copy(data / "labels" / "street_02.txt", data / "labels" / "b.txt")
+    joined = tmp_path / "joined.onnx"
+    assert main(["photos", "--data", str(data), "--out", str(joined), "--join", str(out), "--mirror"]) == 0
+    (again,), _, info, _ = patch_rankers_of(joined)
+    assert info["backbone_side"] == 64 and again.backbone_side == 64
+    torch.testing.assert_close(again.img_std, net.img_std)
