@@ -43,7 +43,7 @@ def main() -> None:
         s, boxes = score_proposals(det.model, r, p, o["pole_prob"], o["image"], wl)  # as rank() scores them
         if r.regress:
             moved += list(box_iou_matrix(gt, boxes).max(1))
-        keep, *_, idx = suppress(p, s, boxes, r, det.min_area)  # as polenet.runtime.ranker.rank ends
+        keep, *_, idx, _ = suppress(p, s, boxes, r, det.min_area)  # as polenet.runtime.ranker.rank ends
         kept += list(box_iou_matrix(gt, boxes[keep]).max(1))
         painted += list(box_iou_matrix(gt, boxes[idx]).max(1)) if len(idx) else [0.0] * len(gt)
     own = np.array(own)

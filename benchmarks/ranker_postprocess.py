@@ -4,13 +4,14 @@ The photos are run once through the model and its ranker (scores and box moves o
 of every proposal's mirrored patch); the variants then re-run only what follows the scoring:
 
 - ``base``: what the runtime does (:func:`polenet.runtime.ranker.suppress`: NMS at the file's
-  ``nms_iou`` on the moved boxes, then painting); ``no paint``: the NMS survivors all kept;
+  ``nms_iou``, or its soft-NMS where the file has ``soft_sigma``, on the moved boxes, then painting);
+  ``no paint``: the survivors all kept;
 - ``nms X``: another suppression IoU;
 - ``mirror ...``: test-time mirroring, the ranker's score (and box moves, mirrored back) on the
   mirrored patch averaged with the plain one (the fit mirrors patches as its augmentation);
 - ``soft-NMS``: Bodla et al. 2017, each box's score decayed by ``exp(-IoU^2 / sigma)`` (Gaussian) or
   ``1 - IoU`` above 0.3 (linear) with every higher-scored kept box instead of removing it, kept down
-  to 0.01, then painted;
+  to 0.01, then painted (``..., no paint``: the survivors all kept);
 - ``vote X``: after NMS, each kept box replaced by the score-weighted mean of every box (its own and
   those it suppressed) at IoU >= ``X`` with it (box voting, Gidaris & Komodakis 2015), the score kept;
 - ``contain X``: after NMS, also a box that lies for more than ``X`` of its area inside a higher-scored
@@ -114,7 +115,7 @@ def score(recs: list[dict], min_area: int, nms_iou: float, mirror: str = "", sof
                 drop[a] = bool(np.any(~drop[:a] & (share[a, :a] > contain)))
             keep = keep[~drop]
         if do_paint:
-            _, _, sc, idx = paint(p, keep, s, min_area, which=True)
+            _, _, sc, idx, _ = paint(p, keep, s, min_area, which=True)
         else:
             idx, sc = keep, s[keep]
         out = b[idx].reshape(-1, 4)
@@ -142,15 +143,18 @@ def main() -> None:
         raise SystemExit(f"{args.model}: this model has no proposal ranker")
     recs = collect(det, args.dataset)
     n = r.nms_iou
-    variants = [("base", {}), ("no paint", {"do_paint": False})]
+    own = {"soft": {"sigma": r.soft_sigma}} if r.soft_sigma else {}
+    variants = [("base", dict(own)), ("no paint", dict(own, do_paint=False))]
     variants += [(f"nms {x:g}", {"nms_iou": x}) for x in (0.2, 0.3, 0.4, 0.5) if abs(x - n) > 1e-9]
     variants += [("mirror: score and box", {"mirror": "both"}), ("mirror: score only", {"mirror": "score"})]
     variants += [(f"soft-NMS gaussian {g:g}", {"soft": {"sigma": g}}) for g in (0.3, 0.5, 1.0)]
+    variants += [(f"soft-NMS gaussian {g:g}, no paint", {"soft": {"sigma": g}, "do_paint": False})
+                 for g in (0.3, 0.5, 1.0)]
     variants += [("soft-NMS linear 0.3", {"soft": {"linear": True}})]
     variants += [(f"contain {c:g}", {"contain": c}) for c in (0.7, 0.9)]
     variants += [(f"vote {v:g}", {"vote": v}) for v in (0.5, 0.6, 0.7, 0.8)]
     print(f"{args.dataset}: {sum(len(x['gt']) for x in recs)} labelled poles in {len(recs)} images, model "
-          f"{args.model} (ranker NMS IoU {n:g})")
+          f"{args.model} (ranker NMS IoU {n:g}, soft-NMS sigma {r.soft_sigma:g})")
     for name, kw in variants:
         a, f1, thr, k = score(recs, det.min_area, kw.pop("nms_iou", n), **kw)
         print(f"{name:28s} AP50 {a:.3f}  best F1 {f1:.3f} at {thr:.2f}  reported boxes {k}", flush=True)

@@ -871,6 +871,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="the convolutional ranker also scores every patch mirrored left-right and reports the "
                          "mean of both views (score and box moves; twice the ranker's work at run time); with "
                          "--patches or --join (then one file is enough)")
+    ap.add_argument("--keep-covered", action="store_true",
+                    help="the detector reports a suppression survivor whose pixels higher-scored ones own with its "
+                         "own mask instead of dropping it (metadata ranker.keep_covered), as the held-out scoring "
+                         "here counts every survivor; with --join one file is enough")
     args = ap.parse_args(argv)
     fitting = [f for f, on in (("--patches", args.patches), ("--regress", args.regress), ("--spatial", args.spatial),
                                ("--scales", args.scales), ("--work-side", args.work_side),
@@ -880,8 +884,9 @@ def main(argv: list[str] | None = None) -> int:
                                ("--iou-target", args.iou_target), ("--cosine", args.cosine),
                                ("--cuts", args.cuts != ap.get_default("cuts")),
                                ("--prob-cuts", args.prob_cuts != ap.get_default("prob_cuts"))) if on]
-    if args.join and (len(args.join) < 2 - (args.mirror or args.soft_nms) or fitting):
-        ap.error("--join takes two or more files (one with --mirror or --soft-nms) and reads the ranker's settings "
+    if args.join and (len(args.join) < 2 - (args.mirror or args.soft_nms or args.keep_covered) or fitting):
+        ap.error("--join takes two or more files (one with --mirror, --soft-nms or --keep-covered) and reads the "
+                 "ranker's settings "
                  "from them"
                  + (f"; without {', '.join(fitting)}" if fitting else f", got {len(args.join)}"))
     if args.soft_nms and not (args.patches or args.join):
@@ -942,7 +947,7 @@ def main(argv: list[str] | None = None) -> int:
                 if (soft := _best_soft(held, "patch ranker", a)) is not None:
                     a, f1, thr, sigma = soft
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
-                            args.patches, args.patch_context, args.regress, scales, sigma)
+                            args.patches, args.patch_context, args.regress, scales, sigma, args.keep_covered)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
                 "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target,
@@ -959,7 +964,8 @@ def main(argv: list[str] | None = None) -> int:
                 it["rank"] = mlp_numpy(norm, st, it["features"].astype(np.float64)) if len(it["features"]) else np.zeros(0)
             best = _best_nms(held, f"epochs {ep}", best, ep)
         a, f1, thr, n_iou, ep = best
-        ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(), scales=scales)
+        ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(), scales=scales,
+                        keep_covered=args.keep_covered)
         info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"hidden": args.hidden}
         add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info, work_side=args.work_side)
     except InputError as exc:
@@ -1009,7 +1015,7 @@ def join(args, src) -> int:
             own = own or network_digest(src.path)
             if network_digest(f) != own:
                 raise InputError(f, f"its ranker was fitted on another network than {args.model}'s")
-        rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5, soft_sigma=0.0)
+        rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5, soft_sigma=0.0, keep_covered=False)
         if probe is not None and (rk, ws) != (probe, work_side):
             raise InputError(f, f"its proposal or patch settings or working size differ from {args.join[0]}'s")
         side = int(info.get("backbone_side") or 0)  # how patch_rankers_of rebuilds the members: one for all
@@ -1027,7 +1033,8 @@ def join(args, src) -> int:
     sigma = 0.0
     if args.soft_nms and (soft := _best_soft(held, f"ensemble of {len(nets)} joined", a)) is not None:
         a, f1, thr, sigma = soft
-    ranker = dataclasses.replace(probe, nms_iou=n_iou, threshold=float(np.clip(thr, 0.01, 0.99)), soft_sigma=sigma)
+    ranker = dataclasses.replace(probe, nms_iou=n_iou, threshold=float(np.clip(thr, 0.01, 0.99)), soft_sigma=sigma,
+                                 keep_covered=args.keep_covered)
     info = _info(args, items, held, fit_items, [i.get("epochs") for i in infos], a, f1, base, src) | {
         "joined": list(args.join), "ensemble": len(nets), "mirror": args.mirror,
         "members": [{k: i.get(k) for k in ("seed", "epochs", "held_out_ap50")} for i in infos],

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -23,7 +23,7 @@ from polenet.runtime.features import keep_segments, resample_labels, run_percept
 from polenet.runtime.fusion import StereoFusion, candidate_features, verified
 from polenet.runtime.merge import merge_collinear
 from polenet.runtime.model import OnnxModel
-from polenet.runtime.ranker import Ranker, rank
+from polenet.runtime.ranker import Ranker, rank, scale_mask
 from polenet.runtime.result import (Candidate, CrossarmDetection, DetectionResult, HoleDetection,
                                     PoleDetection, View2D)
 from polenet.spec import PoleSpec, load_spec
@@ -43,8 +43,16 @@ class _Segments:
     scores: np.ndarray   # (n,) float32
     #: (n, 4) x0 y0 x1 y1: a box-regressing ranker's box of each pole (else the segment's own box)
     boxes: np.ndarray | None = None
+    #: segment index -> (x0, y0, mask crop): a segment whose pixels higher-scored ones own, kept with its
+    #: own mask (a ranker's ``keep_covered``); ``labels`` holds none of its pixels
+    own: dict = field(default_factory=dict)
 
     def mask(self, i: int) -> np.ndarray:
+        if i in self.own:
+            x0, y0, crop = self.own[i]
+            m = np.zeros(self.labels.shape, bool)
+            m[y0:y0 + crop.shape[0], x0:x0 + crop.shape[1]] = crop
+            return m
         return self.labels == (i + 1)
 
     def bbox(self, i: int) -> list[int]:
@@ -246,16 +254,25 @@ class Detector:
         outs, scale = self.perceive(images, wl)
         extra = self.extra_scales(images, wl, outs)
         result = []
+        covered = self.ranker is not None and self.ranker.keep_covered
         for b, o in enumerate(outs):
-            labels, stats, boxes = o["labels"], o["stats"], None
+            labels, stats, boxes, own = o["labels"], o["stats"], None, {}
             if self.ranker is not None:
-                labels, stats, o["scores"], boxes = rank(self.model, self.ranker, labels, stats, o["scores"],
-                                                         o["segment_mask"], o["pole_prob"], self.score_features,
-                                                         self.top_k, self.min_area, o["image"], wl,
-                                                         extra=[e[b] for e in extra])
+                labels, stats, o["scores"], boxes, own = rank(
+                    self.model, self.ranker, labels, stats, o["scores"], o["segment_mask"], o["pole_prob"],
+                    self.score_features, self.top_k, self.min_area, o["image"], wl, extra=[e[b] for e in extra])
             if scale != 1.0:
                 sh, sw = labels.shape
+                small, small_stats = labels, np.asarray(stats, np.int64)
                 labels, stats = resample_labels(labels, stats, (w, h))
+                if covered:  # a thin segment lost on the way back keeps its own mask (any pixel it covered)
+                    for i in np.flatnonzero(stats[:, 4] == 0):
+                        if int(i) not in own:
+                            x, y, bw, bh, _ = small_stats[i]
+                            own[int(i)] = (int(x), int(y), small[y:y + bh, x:x + bw] == i + 1)
+                own = {i: scale_mask(*v, (sw, sh), (w, h)) for i, v in own.items()}
+                for i, (x, y, crop) in own.items():
+                    stats[i] = (x, y, crop.shape[1], crop.shape[0], int(crop.sum()))
                 if boxes is not None:
                     boxes = np.round(boxes * np.array([w / sw, h / sh] * 2)).astype(np.int64)
                     boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, w)
@@ -266,7 +283,9 @@ class Detector:
                 labels, stats = keep_segments(labels, stats, ~gone)
                 scores = scores[~gone]
                 boxes = None if boxes is None else boxes[~gone]
-            result.append(_Segments(labels, stats, scores, boxes))
+                at = np.cumsum(~gone) - 1
+                own = {int(at[i]): v for i, v in own.items() if not gone[i]}
+            result.append(_Segments(labels, stats, scores, boxes, own))
         return result
 
     def detect(self, left: np.ndarray, right: np.ndarray | None = None, rig: StereoRig | None = None,

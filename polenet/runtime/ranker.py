@@ -12,7 +12,8 @@ few box features (:data:`BOX_FEATURES`), and scores them with a second MLP that 
 graph branch (input ``ranker_features``, output ``ranker_scores``; :mod:`polenet.train.fit_ranker`
 fits it). Overlapping proposals are suppressed by box IoU (``nms_iou``), higher score kept, and the
 survivors are painted into one label image, lowest score first, so that a segment owns the pixels
-it shares with a lower-scored one. NumPy and OpenCV only.
+it shares with a lower-scored one (a survivor left with too few pixels is dropped, or, where the ranker
+says ``keep_covered``, reported with its own mask). NumPy and OpenCV only.
 """
 from __future__ import annotations
 
@@ -27,8 +28,8 @@ from polenet.runtime.features import (FEATURE_NAMES, PIXEL_SCORE, keep_segments,
                                       segment_features)
 
 __all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
-           "ranker_scores", "rank", "refine_boxes", "box_deltas", "score_proposals", "soft_nms", "suppress",
-           "suppression"]
+           "ranker_scores", "rank", "refine_boxes", "box_deltas", "scale_mask", "score_proposals", "soft_nms",
+           "suppress", "suppression"]
 
 #: a regressed box edge moves by at most this many of the proposal's width / height
 MAX_DELTA = 3.0
@@ -60,6 +61,10 @@ class Ranker:
     #: suppression: 0 for greedy NMS at ``nms_iou``; > 0 for Gaussian soft-NMS (Bodla et al. 2017) of
     #: this sigma instead (:func:`soft_nms`: overlapping boxes' scores decayed, not removed)
     soft_sigma: float = 0.0
+    #: a suppression survivor whose pixels higher-scored ones own (fewer than ``min_area`` left to it by
+    #: :func:`paint`) is still reported, with its own mask, instead of dropped: the fit's held-out scoring
+    #: keeps every survivor, and so does a detector that reports overlapping poles
+    keep_covered: bool = False
 
     def __post_init__(self):
         if not 0.0 <= self.soft_sigma <= 10.0:
@@ -88,7 +93,8 @@ class Ranker:
         return cls(tuple(float(t) for t in d["cuts"]), tuple(float(t) for t in d["prob_cuts"]),
                    float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]), int(d.get("patch_size", 0)),
                    float(d.get("patch_context", 0.15)), bool(d.get("regress", False)),
-                   tuple(float(f) for f in d.get("scales", ())), float(d.get("soft_sigma", 0.0)))
+                   tuple(float(f) for f in d.get("scales", ())), float(d.get("soft_sigma", 0.0)),
+                   bool(d.get("keep_covered", False)))
 
     def to_json(self) -> str:
         d = {"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
@@ -100,6 +106,8 @@ class Ranker:
             d["scales"] = list(self.scales)
         if self.soft_sigma:  # (older files and runtimes: no key, greedy NMS)
             d["soft_sigma"] = self.soft_sigma
+        if self.keep_covered:  # (older files and runtimes: no key, covered survivors dropped)
+            d["keep_covered"] = True
         return json.dumps(d)
 
 
@@ -236,12 +244,13 @@ def soft_nms(boxes: np.ndarray, scores: np.ndarray, sigma: float, floor: float =
     return np.array(keep, np.int64), s
 
 
-def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int, which: bool = False
-          ) -> tuple[np.ndarray, ...]:
+def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int, which: bool = False,
+          covered: bool = False) -> tuple:
     """The kept proposals as one label image: ``labels`` (1..n by decreasing score), OpenCV ``stats``
-    ``(n, 5)`` and ``scores`` ``(n,)`` (and, with ``which``, the proposal index of each label). Painted
-    lowest score first, so a proposal owns the pixels it shares with a lower-scored one; a proposal left
-    with fewer than ``min_area`` pixels is dropped."""
+    ``(n, 5)`` and ``scores`` ``(n,)``. Painted lowest score first, so a proposal owns the pixels it
+    shares with a lower-scored one; a proposal left with fewer than ``min_area`` pixels is dropped, or
+    with ``covered`` kept with its own mask, which ``labels`` does not hold. With ``which`` also each
+    label's proposal index and those own masks: ``{label index: (x0, y0, mask crop)}``."""
     h, w = props.label_images[0].shape
     out = np.zeros((h, w), np.int32)
     keep = np.asarray(keep, np.int64)
@@ -251,20 +260,50 @@ def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int,
         x0, y0, x1, y1 = (int(v) for v in props.boxes[j])
         lab = props.label_images[props.source[j]][y0:y1, x0:x1]
         out[y0:y1, x0:x1][lab == props.label[j]] = rank + 1
-    stats, kept, index, lut = [], [], [], np.zeros(len(order) + 1, np.int32)
+    stats, kept, index, own, lut = [], [], [], {}, np.zeros(len(order) + 1, np.int32)
     for rank, j in enumerate(order):
         x0, y0, x1, y1 = (int(v) for v in props.boxes[j])
         crop = (out[y0:y1, x0:x1] == rank + 1).astype(np.uint8)
         area = int(cv2.countNonZero(crop))
-        if area < max(1, min_area):
-            continue
+        mine = area >= max(1, min_area)
+        if not mine:
+            if not covered:
+                continue
+            crop = (props.label_images[props.source[j]][y0:y1, x0:x1] == props.label[j]).astype(np.uint8)
+            area = int(cv2.countNonZero(crop))
+            if area < max(1, min_area):
+                continue
         bx, by, bw, bh = cv2.boundingRect(crop)
+        if not mine:
+            own[len(kept)] = (bx + x0, by + y0, crop[by:by + bh, bx:bx + bw] > 0)
         stats.append((bx + x0, by + y0, bw, bh, area))
         kept.append(scores[j])
         index.append(j)
-        lut[rank + 1] = len(kept)
+        if mine:
+            lut[rank + 1] = len(kept)
     res = lut[out], np.array(stats, np.int64).reshape(-1, 5), np.array(kept, np.float64)
-    return res + (np.array(index, np.int64),) if which else res
+    return res + (np.array(index, np.int64), own) if which else res
+
+
+def scale_mask(x0: int, y0: int, crop: np.ndarray, size: tuple[int, int], to: tuple[int, int]
+               ) -> tuple[int, int, np.ndarray]:
+    """An own mask of :func:`paint` (``crop`` at ``x0, y0`` in an image of ``size`` = ``(w, h)``) brought
+    to an image of size ``to``: nearest neighbour up, any covered pixel down (a thin mask keeps a line of
+    pixels); the crop trimmed to its pixels (empty where none is left)."""
+    (w, h), (tw, th) = size, to
+    fx, fy = tw / w, th / h
+    ch, cw = crop.shape
+    a0, b0 = min(tw - 1, int(np.floor(x0 * fx))), min(th - 1, int(np.floor(y0 * fy)))
+    a1, b1 = min(tw, max(a0 + 1, int(np.ceil((x0 + cw) * fx)))), min(th, max(b0 + 1, int(np.ceil((y0 + ch) * fy))))
+    src = crop.astype(np.float32)
+    if fx < 1.0 or fy < 1.0:
+        r = cv2.resize(src, (a1 - a0, b1 - b0), interpolation=cv2.INTER_AREA) > 0
+    else:
+        r = cv2.resize(src, (a1 - a0, b1 - b0), interpolation=cv2.INTER_NEAREST) > 0
+    if not r.any():
+        return a0, b0, np.zeros((0, 0), bool)
+    bx, by, bw, bh = cv2.boundingRect(r.astype(np.uint8))
+    return a0 + bx, b0 + by, r[by:by + bh, bx:bx + bw]
 
 
 def ranker_scores(model, features: np.ndarray, patches: np.ndarray | None = None, boxes: bool = False):
@@ -317,17 +356,19 @@ def refine_boxes(boxes: np.ndarray, deltas: np.ndarray, size: tuple[int, int]) -
 def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: np.ndarray,
          segment_mask: np.ndarray, pole_prob: np.ndarray, score_fn: Callable[[np.ndarray], np.ndarray],
          top_k: int, min_area: int, image: np.ndarray | None = None, white_level: float = 255.0,
-         extra: list[dict] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+         extra: list[dict] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, dict]:
     """One image's segments replaced by its ranked, suppressed and painted proposals (module doc):
-    ``labels``, ``stats``, ``scores`` and, for a box-regressing ranker, each segment's refined box
-    ``(n, 4)`` (else ``None``; suppression then runs on the refined boxes). ``image`` (at the labels'
-    size) and its ``white_level`` are needed by a convolutional ranker; ``extra``: the model's outputs at
+    ``labels``, ``stats``, ``scores``, for a box-regressing ranker each segment's refined box ``(n, 4)``
+    (else ``None``; suppression then runs on the refined boxes), and :func:`paint`'s own masks of the
+    covered survivors (``ranker.keep_covered``; else empty). ``image`` (at the labels' size) and its
+    ``white_level`` are needed by a convolutional ranker; ``extra``: the model's outputs at
     ``ranker.scales`` (:func:`make_proposals`)."""
     props = make_proposals(labels, stats, scores, segment_mask, pole_prob, ranker, score_fn, top_k, min_area,
                            extra)
     s, boxes = score_proposals(model, ranker, props, pole_prob, image, white_level)
-    _, labels, stats, scores, index = suppress(props, s, boxes, ranker, min_area)
-    return labels, stats, scores, (boxes[index].astype(np.int64).reshape(-1, 4) if ranker.regress else None)
+    _, labels, stats, scores, index, own = suppress(props, s, boxes, ranker, min_area)
+    return (labels, stats, scores, (boxes[index].astype(np.int64).reshape(-1, 4) if ranker.regress else None),
+            own)
 
 
 def score_proposals(model, ranker: Ranker, props: Proposals, pole_prob: np.ndarray, image: np.ndarray | None = None,
@@ -351,11 +392,11 @@ def suppress(props: Proposals, scores: np.ndarray, boxes: np.ndarray, ranker: Ra
              ) -> tuple[np.ndarray, ...]:
     """The ranker's last step on scored proposals: :func:`nms` at ``ranker.nms_iou`` (or, where the
     ranker says so, :func:`soft_nms` of ``ranker.soft_sigma``, whose decayed scores are the reported ones)
-    on ``boxes`` (the proposals' own, or a regressing ranker's moved ones), then :func:`paint`. Returns
-    the survivors' indices and :func:`paint`'s ``labels``, ``stats``, ``scores`` and proposal index of
-    each label."""
+    on ``boxes`` (the proposals' own, or a regressing ranker's moved ones), then :func:`paint` (covered
+    survivors kept where ``ranker.keep_covered``). Returns the survivors' indices and :func:`paint`'s
+    ``labels``, ``stats``, ``scores``, proposal index of each label and own masks."""
     keep, scores = suppression(boxes, scores, ranker.nms_iou, ranker.soft_sigma)
-    return (keep,) + paint(props, keep, scores, min_area, which=True)
+    return (keep,) + paint(props, keep, scores, min_area, which=True, covered=ranker.keep_covered)
 
 
 def suppression(boxes: np.ndarray, scores: np.ndarray, nms_iou: float, soft_sigma: float = 0.0

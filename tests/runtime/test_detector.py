@@ -351,6 +351,25 @@ def test_work_side_with_a_ranker_reports_boxes_at_the_image_size(demo, tmp_path)
         assert 0 <= x0 < x1 <= left.shape[1] and 0 <= y0 < y1 <= left.shape[0]
 
 
+def test_keep_covered_reports_every_survivor_and_the_rest_as_before(demo, tmp_path):
+    """A ranker with keep_covered: the candidates are the plain file's (same boxes and scores) and the
+    survivors that painting left without pixels, each with a mask of its own inside the image."""
+    pytest.importorskip("onnx")
+    left = cv2.imread(str(demo / "left.png"))
+    plain = Detector.load("photos")
+    r = json.loads(plain.ranker.to_json())
+    r["keep_covered"] = True
+    det = Detector.load(_with_metadata("photos", tmp_path / "photos-kc.onnx", ranker=json.dumps(r)))
+    assert det.ranker.keep_covered and not plain.ranker.keep_covered
+    a, b = plain.detect(left, keep_all=True).candidates, det.detect(left, keep_all=True).candidates
+    key = lambda c: (tuple(c.bbox), round(c.score, 6))  # noqa: E731
+    assert len(b) > len(a) and not (set(map(key, a)) - set(map(key, b)))
+    for c in b:
+        assert c.mask.shape == left.shape[:2] and c.mask.any()
+        x0, y0, x1, y1 = c.bbox
+        assert 0 <= x0 < x1 <= left.shape[1] and 0 <= y0 < y1 <= left.shape[0]
+
+
 @pytest.mark.parametrize("bad", [0, -5, "big", 100000])
 def test_bad_work_side_metadata_is_one_clear_error(tmp_path, bad):
     pytest.importorskip("onnx")

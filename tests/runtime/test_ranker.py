@@ -78,7 +78,7 @@ def test_soft_nms_decays_overlapping_scores_instead_of_removing_them():
         lab[y0:y1, x0:x1][lab[y0:y1, x0:x1] == 0] = k + 1
     props = Proposals([lab], np.zeros(4, int), np.arange(1, 5), boxes, np.zeros((4, len(feature_names())), np.float32),
                       scores)
-    keep, labels, stats, painted, index = suppress(props, scores, boxes, r, min_area=1)
+    keep, labels, stats, painted, index, _ = suppress(props, scores, boxes, r, min_area=1)
     assert set(keep) == {0, 1, 2, 3}  # greedy NMS at 0.5 would have removed box 0
     np.testing.assert_allclose(painted, soft_nms(boxes, scores, 0.5)[1][index])
     assert list(suppress(props, scores, boxes, _ranker(), min_area=1)[0]) == [1, 2, 3]
@@ -101,6 +101,32 @@ def test_paint_gives_shared_pixels_to_the_higher_score():
     assert list(scores) == [] and labels.max() == 0
     labels, stats, scores = paint(props, np.array([0, 1]), np.array([0.9, 0.8]), min_area=10)
     assert list(scores) == [0.9] and set(np.unique(labels)) == {0, 1}  # the pole's pixels went to the blob
+    # covered: the pole is still reported, with its own mask, which the label image does not hold
+    labels, stats, scores, index, own = paint(props, np.array([0, 1]), np.array([0.9, 0.8]), min_area=10,
+                                              which=True, covered=True)
+    assert list(scores) == [0.9, 0.8] and list(index) == [0, 1] and set(np.unique(labels)) == {0, 1}
+    assert list(own) == [1] and own[1][:2] == (5, 5) and own[1][2].shape == (50, 7) and own[1][2].all()
+    assert list(stats[1]) == [5, 5, 7, 50, 350]
+    # not covered: nothing of its own
+    assert paint(props, np.array([0, 1]), np.array([0.2, 0.8]), min_area=10, which=True, covered=True)[4] == {}
+
+
+def test_scale_mask_keeps_a_thin_mask_on_the_way_down_and_places_it():
+    from polenet.runtime.ranker import scale_mask
+
+    line = np.ones((40, 1), bool)                       # one pixel wide at 2x: nearest neighbour could lose it
+    x0, y0, crop = scale_mask(21, 10, line, (100, 100), (50, 50))
+    assert (x0, y0) == (10, 5) and crop.shape == (20, 1) and crop.all()
+    x0, y0, crop = scale_mask(3, 4, np.ones((2, 3), bool), (10, 10), (20, 20))  # up: nearest neighbour
+    assert (x0, y0) == (6, 8) and crop.shape == (4, 6) and crop.all()
+    x0, y0, crop = scale_mask(99, 99, np.ones((1, 1), bool), (100, 100), (10, 10))  # at the far corner
+    assert (x0, y0) == (9, 9) and crop.shape == (1, 1)
+
+
+def test_keep_covered_round_trips_and_is_absent_from_older_files():
+    r = _ranker(keep_covered=True)
+    assert Ranker.from_metadata(r.to_json()) == r and json.loads(r.to_json())["keep_covered"] is True
+    assert "keep_covered" not in _ranker().to_json() and not Ranker.from_metadata(_ranker().to_json()).keep_covered
 
 
 def test_proposals_add_the_tight_pole_of_a_leaking_segment():
@@ -721,6 +747,9 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
     sigma = sm.metadata["ranker_fit"]["soft_nms"]
     assert Ranker.from_metadata(sm.metadata["ranker"]).soft_sigma == sigma and sigma in (0.0, 0.3, 0.5, 1.0)
     assert patch_rankers_of(soft)[1].soft_sigma == sigma
+    kc = tmp_path / "kc.onnx"  # --keep-covered: one file, the flag stored
+    assert main(base[:-1] + [str(kc), "--join", str(files[0]), "--keep-covered"]) == 0
+    assert Ranker.from_metadata(OnnxModel.load(str(kc)).metadata["ranker"]).keep_covered
     assert main(base + ["--join", str(files[1]), "--mirror"]) == 0  # one file, both views of each patch
     model = OnnxModel.load(str(out))
     assert model.metadata["ranker_fit"]["mirror"] is True
