@@ -356,8 +356,9 @@ def test_keep_covered_reports_every_survivor_and_the_rest_as_before(demo, tmp_pa
     survivors that painting left without pixels, each with a mask of its own inside the image."""
     pytest.importorskip("onnx")
     left = cv2.imread(str(demo / "left.png"))
-    plain = Detector.load("photos")
-    r = json.loads(plain.ranker.to_json())
+    r = json.loads(Detector.load("photos").ranker.to_json())
+    r.pop("keep_covered", None)  # (the shipped file has it since session 27)
+    plain = Detector.load(_with_metadata("photos", tmp_path / "photos-plain.onnx", ranker=json.dumps(r)))
     r["keep_covered"] = True
     det = Detector.load(_with_metadata("photos", tmp_path / "photos-kc.onnx", ranker=json.dumps(r)))
     assert det.ranker.keep_covered and not plain.ranker.keep_covered
