@@ -20,7 +20,10 @@ optional input ``ranker_patches``).
 ``--join A --join B ...``: instead of fitting, the convolutional rankers of files this tool wrote (on the
 same network, with the same proposal settings) joined as one ensemble (:func:`join`). ``--mirror`` (with
 ``--patches`` or ``--join``; one file then suffices): every patch is also scored mirrored left-right and
-the two views averaged (:func:`ranker_ensemble`).
+the two views averaged (:func:`ranker_ensemble`). ``--keep-covered`` (any fit or join; with ``--join`` one
+file suffices): the file tells the detector to report a suppression survivor that painting leaves without
+pixels with its own mask (metadata ``ranker.keep_covered``), as the held-out scoring here counts every
+survivor.
 
 ``--fold-model A --fold-model B ...`` (K files): out-of-fold proposals. File k is the model trained
 without fold k of K of the data (``polenet train ... --data.fold k/K``, folds by photo,
