@@ -4,8 +4,8 @@ The photos are run once through the model and its ranker (scores and box moves o
 of every proposal's mirrored patch); the variants then re-run only what follows the scoring:
 
 - ``base``: what the runtime does (:func:`polenet.runtime.ranker.suppress`: NMS at the file's
-  ``nms_iou``, or its soft-NMS where the file has ``soft_sigma``, on the moved boxes, then painting);
-  ``no paint``: the survivors all kept;
+  ``nms_iou``, or its soft-NMS where the file has ``soft_sigma``, on the moved boxes, then painting, which
+  drops none where the file has ``keep_covered``); ``no paint``: the survivors all kept;
 - ``nms X``: another suppression IoU;
 - ``mirror ...``: test-time mirroring, the ranker's score (and box moves, mirrored back) on the
   mirrored patch averaged with the plain one (the fit mirrors patches as its augmentation);
@@ -144,6 +144,7 @@ def main() -> None:
     recs = collect(det, args.dataset)
     n = r.nms_iou
     own = {"soft": {"sigma": r.soft_sigma}} if r.soft_sigma else {}
+    own |= {"do_paint": False} if r.keep_covered else {}  # (every survivor reported: painting drops none)
     variants = [("base", dict(own)), ("no paint", dict(own, do_paint=False))]
     variants += [(f"nms {x:g}", {"nms_iou": x}) for x in (0.2, 0.3, 0.4, 0.5) if abs(x - n) > 1e-9]
     variants += [("mirror: score and box", {"mirror": "both"}), ("mirror: score only", {"mirror": "score"})]
@@ -154,7 +155,7 @@ def main() -> None:
     variants += [(f"contain {c:g}", {"contain": c}) for c in (0.7, 0.9)]
     variants += [(f"vote {v:g}", {"vote": v}) for v in (0.5, 0.6, 0.7, 0.8)]
     print(f"{args.dataset}: {sum(len(x['gt']) for x in recs)} labelled poles in {len(recs)} images, model "
-          f"{args.model} (ranker NMS IoU {n:g}, soft-NMS sigma {r.soft_sigma:g})")
+          f"{args.model} (ranker NMS IoU {n:g}, soft-NMS sigma {r.soft_sigma:g}, keep_covered {r.keep_covered})")
     for name, kw in variants:
         a, f1, thr, k = score(recs, det.min_area, kw.pop("nms_iou", n), **kw)
         print(f"{name:28s} AP50 {a:.3f}  best F1 {f1:.3f} at {thr:.2f}  reported boxes {k}", flush=True)
