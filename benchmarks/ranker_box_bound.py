@@ -44,8 +44,8 @@ def main() -> None:
         if r.regress:
             moved += list(box_iou_matrix(gt, boxes).max(1))
         keep, *_, idx, _ = suppress(p, s, boxes, r, det.min_area)  # as polenet.runtime.ranker.rank ends
-        kept += list(box_iou_matrix(gt, boxes[keep]).max(1)) if len(keep) else [0.0] * len(gt)  # (soft-NMS: none
-        # may be left above its floor)
+        # (soft-NMS may leave no box above its floor)
+        kept += list(box_iou_matrix(gt, boxes[keep]).max(1)) if len(keep) else [0.0] * len(gt)
         painted += list(box_iou_matrix(gt, boxes[idx]).max(1)) if len(idx) else [0.0] * len(gt)
     own = np.array(own)
     print(f"{args.dataset}: {len(own)} labelled poles, model {args.model}")

@@ -263,9 +263,10 @@ class Detector:
                     self.score_features, self.top_k, self.min_area, o["image"], wl, extra=[e[b] for e in extra])
             if scale != 1.0:
                 sh, sw = labels.shape
-                small, small_stats = labels, np.asarray(stats, np.int64)
+                small, small_stats = labels, stats
                 labels, stats = resample_labels(labels, stats, (w, h))
                 if covered:  # a thin segment lost on the way back keeps its own mask (any pixel it covered)
+                    small_stats = np.asarray(small_stats, np.int64)
                     for i in np.flatnonzero(stats[:, 4] == 0):
                         if int(i) not in own:
                             x, y, bw, bh, _ = small_stats[i]

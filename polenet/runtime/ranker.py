@@ -274,13 +274,13 @@ def paint(props: Proposals, keep: np.ndarray, scores: np.ndarray, min_area: int,
             if area < max(1, min_area):
                 continue
         bx, by, bw, bh = cv2.boundingRect(crop)
-        if not mine:
+        if mine:
+            lut[rank + 1] = len(kept) + 1
+        else:
             own[len(kept)] = (bx + x0, by + y0, crop[by:by + bh, bx:bx + bw] > 0)
         stats.append((bx + x0, by + y0, bw, bh, area))
         kept.append(scores[j])
         index.append(j)
-        if mine:
-            lut[rank + 1] = len(kept)
     res = lut[out], np.array(stats, np.int64).reshape(-1, 5), np.array(kept, np.float64)
     return res + (np.array(index, np.int64), own) if which else res
 
@@ -295,11 +295,9 @@ def scale_mask(x0: int, y0: int, crop: np.ndarray, size: tuple[int, int], to: tu
     ch, cw = crop.shape
     a0, b0 = min(tw - 1, int(np.floor(x0 * fx))), min(th - 1, int(np.floor(y0 * fy)))
     a1, b1 = min(tw, max(a0 + 1, int(np.ceil((x0 + cw) * fx)))), min(th, max(b0 + 1, int(np.ceil((y0 + ch) * fy))))
-    src = crop.astype(np.float32)
-    if fx < 1.0 or fy < 1.0:
-        r = cv2.resize(src, (a1 - a0, b1 - b0), interpolation=cv2.INTER_AREA) > 0
-    else:
-        r = cv2.resize(src, (a1 - a0, b1 - b0), interpolation=cv2.INTER_NEAREST) > 0
+    down = fx < 1.0 or fy < 1.0
+    r = cv2.resize(crop.astype(np.float32), (a1 - a0, b1 - b0),
+                   interpolation=cv2.INTER_AREA if down else cv2.INTER_NEAREST) > 0
     if not r.any():
         return a0, b0, np.zeros((0, 0), bool)
     bx, by, bw, bh = cv2.boundingRect(r.astype(np.uint8))
