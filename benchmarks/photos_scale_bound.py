@@ -29,7 +29,7 @@ def proposal_boxes(det: Detector, img: np.ndarray, wl: float, side: int) -> np.n
     outs, s = det.perceive([img], wl)
     o = outs[0]
     p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], det.ranker,
-                       det.score_features, det.top_k, det.min_area)
+                       det.score_features, det.top_k, det.min_area, context=o.get("pixel_context"))
     return p.boxes / s
 
 

@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from polenet.errors import InputError
-from polenet.runtime.ranker import (MAX_DELTA, Ranker, box_deltas, feature_names, make_proposals, patches,
+from polenet.runtime.ranker import (CONTEXT_OUTPUT, MAX_DELTA, Ranker, box_deltas, feature_names, make_proposals, patches,
                                     refine_boxes, suppression)
 
 log = logging.getLogger(__name__)
@@ -81,7 +81,7 @@ def photo_proposals(det, ranker: Ranker, item) -> tuple[dict, float, object, np.
     o = outs[0]
     extra = [e[0] for e in det.extra_scales([img], wl, outs, ranker)]
     p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], ranker,
-                       det.score_features, det.top_k, det.min_area, extra)
+                       det.score_features, det.top_k, det.min_area, extra, o.get(CONTEXT_OUTPUT))
     gt = np.array([list(i.bbox) for i in item.instances if i.category == "pole"], float).reshape(-1, 4) * s
     return o, wl, p, gt
 
@@ -155,7 +155,8 @@ def _cache_key(model_sha256: str, datasets: list[str], ranker: Ranker, work_side
     return {"format": CACHE_FORMAT, "model": model_sha256, "data": [stamp(p) for p in datasets],
             "cuts": list(ranker.cuts), "prob_cuts": list(ranker.prob_cuts), "patch_size": ranker.patch_size,
             "patch_context": ranker.patch_context, "scales": list(ranker.scales), "work_side": work_side,
-            **({"fold_models": list(fold_sha256)} if fold_sha256 else {})}
+            **({"fold_models": list(fold_sha256)} if fold_sha256 else {}),
+            **({"context": ranker.context} if ranker.context else {})}
 
 
 def cached_collect(model: str, model_sha256: str, datasets: list[str], ranker: Ranker, work_side: int | None,
@@ -593,7 +594,9 @@ def ranker_ensemble(nets: list, mirror: bool = False):
         def forward(self, features, patches):
             if self.mirror:  # one batch of both views: the patches, then the same patches mirrored
                 features, patches = torch.cat([features, features], 0), torch.cat([patches, patches.flip(3)], 0)
-            outs = [m(features, patches) for m in self.members]
+            # each member reads the features it was fitted on: a context ranker's map features come last,
+            # so a member without them takes the first columns
+            outs = [m(features[:, :m.mean.shape[0]], patches) for m in self.members]
             if self.regress:
                 score, deltas = torch.stack([o[0] for o in outs]).mean(0), torch.stack([o[1] for o in outs]).mean(0)
             else:
@@ -874,6 +877,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="the convolutional ranker also scores every patch mirrored left-right and reports the "
                          "mean of both views (score and box moves; twice the ranker's work at run time); with "
                          "--patches or --join (then one file is enough)")
+    ap.add_argument("--context", action="store_true",
+                    help="the ranker also reads the network's feature map (MODEL's pixel_context output: "
+                         "python -m polenet.export.context MODEL OUT adds it), its mean over each proposal's box "
+                         "and the ring around it as features (metadata ranker.context); with --join the members "
+                         "with it and without it can be joined")
     ap.add_argument("--keep-covered", action="store_true",
                     help="the detector reports a suppression survivor whose pixels higher-scored ones own with its "
                          "own mask instead of dropping it (metadata ranker.keep_covered), as the held-out scoring "
@@ -926,8 +934,15 @@ def main(argv: list[str] | None = None) -> int:
     from polenet.runtime.model import OnnxModel
     try:
         src = OnnxModel.load(args.model)
+        ctx = context_channels(src) if args.context else 0
+        if args.context and not ctx:
+            raise InputError(src.path, f"--context needs a {CONTEXT_OUTPUT} output: python -m polenet.export.context "
+                                       f"{args.model} OUT writes a copy with it")
         if args.join:
             return join(args, src)
+        if ctx:
+            import dataclasses
+            probe = dataclasses.replace(probe, features=feature_names(ctx), context=ctx)
         items = cached_collect(args.model, src.sha256, args.data, probe, args.work_side, args.cache,
                                tuple(args.fold_model))
         fit_items, held, base = _split(items, args.data[0])
@@ -949,15 +964,16 @@ def main(argv: list[str] | None = None) -> int:
                     score_held(net, held)  # the chosen state's scores, as the ensemble's above
                 if (soft := _best_soft(held, "patch ranker", a)) is not None:
                     a, f1, thr, sigma = soft
-            ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(),
-                            args.patches, args.patch_context, args.regress, scales, sigma, args.keep_covered)
+            ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(ctx),
+                            args.patches, args.patch_context, args.regress, scales, sigma, args.keep_covered, ctx)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
                 "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target,
                 "cosine": args.cosine, "mirror": args.mirror, "prob_jitter": args.prob_jitter,
-                "patch_backbone": args.patch_backbone, "backbone_side": args.backbone_side, "soft_nms": sigma}
+                "patch_backbone": args.patch_backbone, "backbone_side": args.backbone_side, "soft_nms": sigma,
+                "context": ctx}
             add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
-                       sub=patch_branch_proto(net, len(feature_names()), args.patches), work_side=args.work_side)
+                       sub=patch_branch_proto(net, len(feature_names(ctx)), args.patches), work_side=args.work_side)
             return _report(args, info, base, a, ranker, n_iou)
         norm, states = fit(fit_items, args.hidden, args.seed)
         best = None
@@ -967,8 +983,8 @@ def main(argv: list[str] | None = None) -> int:
                 it["rank"] = mlp_numpy(norm, st, it["features"].astype(np.float64)) if len(it["features"]) else np.zeros(0)
             best = _best_nms(held, f"epochs {ep}", best, ep)
         a, f1, thr, n_iou, ep = best
-        ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(), scales=scales,
-                        keep_covered=args.keep_covered)
+        ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(ctx), scales=scales,
+                        keep_covered=args.keep_covered, context=ctx)
         info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"hidden": args.hidden}
         add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info, work_side=args.work_side)
     except InputError as exc:
@@ -985,9 +1001,21 @@ def _split(items: list[dict], data: str) -> tuple[list[dict], list[dict], tuple]
     held = [it for it, h in zip(items, hold) if h]
     if not held or not fit_items:
         raise InputError(data, f"too few labelled images to split ({len(items)})")
+    at = feature_names().index("model_logit")  # (a context ranker's map features come after it)
     for it in held:
-        it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, -1].astype(np.float64)))  # the model's own score
+        it["own"] = 1.0 / (1.0 + np.exp(-it["features"][:, at].astype(np.float64)))  # the model's own score
     return fit_items, held, average_precision(held, "own", 0.5)
+
+
+def context_channels(model) -> int:
+    """The channels of ``model``'s (an ``OnnxModel``) feature-map output :data:`CONTEXT_OUTPUT`, 0 without one."""
+    for o in model.session.get_outputs():
+        if o.name == CONTEXT_OUTPUT:
+            c = o.shape[1] if len(o.shape) == 4 else None
+            if not isinstance(c, int) or c < 1:
+                raise InputError(model.path, f"its {CONTEXT_OUTPUT} output has no fixed channel count ({o.shape})")
+            return c
+    return 0
 
 
 def network_digest(path) -> str:
@@ -1019,8 +1047,15 @@ def join(args, src) -> int:
             if network_digest(f) != own:
                 raise InputError(f, f"its ranker was fitted on another network than {args.model}'s")
         rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5, soft_sigma=0.0, keep_covered=False)
-        if probe is not None and (rk, ws) != (probe, work_side):
+        plain = dataclasses.replace(rk, features=feature_names(), context=0)  # members with and without context
+        if probe is not None and (plain, ws) != (dataclasses.replace(probe, features=feature_names(), context=0),
+                                                 work_side):
             raise InputError(f, f"its proposal or patch settings or working size differ from {args.join[0]}'s")
+        if rk.context and rk.context != context_channels(src):
+            raise InputError(f, f"its ranker reads {rk.context} context channels; {args.model} has "
+                                f"{context_channels(src) or 'no'} {CONTEXT_OUTPUT} output")
+        if probe is not None and probe.context > rk.context:
+            rk = probe  # the joined file reads the widest member's features
         side = int(info.get("backbone_side") or 0)  # how patch_rankers_of rebuilds the members: one for all
         if infos and side != int(infos[0].get("backbone_side") or 0):
             raise InputError(f, f"its ranker's --backbone-side ({side}) differs from {args.join[0]}'s")
@@ -1045,7 +1080,7 @@ def join(args, src) -> int:
         "backbone_side": int(infos[0].get("backbone_side") or 0)}
     del info["seed"]  # the members' own, above: this command fitted nothing
     add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
-               sub=patch_branch_proto(net, len(feature_names()), probe.patch_size), work_side=work_side)
+               sub=patch_branch_proto(net, len(feature_names(probe.context)), probe.patch_size), work_side=work_side)
     return _report(args, info, base, a, ranker, n_iou)
 
 

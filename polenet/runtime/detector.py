@@ -23,7 +23,7 @@ from polenet.runtime.features import keep_segments, resample_labels, run_percept
 from polenet.runtime.fusion import StereoFusion, candidate_features, verified
 from polenet.runtime.merge import merge_collinear
 from polenet.runtime.model import OnnxModel
-from polenet.runtime.ranker import Ranker, rank, scale_mask
+from polenet.runtime.ranker import CONTEXT_OUTPUT, Ranker, rank, scale_mask
 from polenet.runtime.result import (Candidate, CrossarmDetection, DetectionResult, HoleDetection,
                                     PoleDetection, View2D)
 from polenet.spec import PoleSpec, load_spec
@@ -139,6 +139,9 @@ class Detector:
                 if ranker.patch_size and "ranker_patches" not in optional:
                     raise InputError(model.path, "metadata names a patch ranker but the graph has no "
                                                  "ranker_patches input")
+                if ranker.context and CONTEXT_OUTPUT not in model.output_names():
+                    raise InputError(model.path, f"metadata names a context ranker but the graph has no "
+                                                 f"{CONTEXT_OUTPUT} output")
         if ranker is not None and not isinstance(ranker, Ranker):
             raise ValueError(f"ranker must be 'model', None or a Ranker, got {ranker!r}")
         self.ranker = ranker
@@ -260,7 +263,8 @@ class Detector:
             if self.ranker is not None:
                 labels, stats, o["scores"], boxes, own = rank(
                     self.model, self.ranker, labels, stats, o["scores"], o["segment_mask"], o["pole_prob"],
-                    self.score_features, self.top_k, self.min_area, o["image"], wl, extra=[e[b] for e in extra])
+                    self.score_features, self.top_k, self.min_area, o["image"], wl, extra=[e[b] for e in extra],
+                    context=o.get(CONTEXT_OUTPUT))
             if scale != 1.0:
                 sh, sw = labels.shape
                 small, small_stats = labels, stats

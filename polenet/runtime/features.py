@@ -177,7 +177,8 @@ def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_
     Returns:
         per image a dict: the requested ``(H, W)`` uint8 maps, ``labels`` ``(H, W)`` int32, ``stats``
         ``(n, 5)``, ``features`` ``(n, F)`` float32 (F = 10, or 11 with the model's ``pole_prob``
-        output, also returned) and ``scores`` ``(n,)`` float32 of the ``n`` kept segments.
+        output, also returned) and ``scores`` ``(n,)`` float32 of the ``n`` kept segments; with a
+        ``pixel_context`` output (a context ranker's file) also that ``(C, h, w)`` feature map.
 
     Raises:
         ValueError: a map name that no polenet layout has, or images of different sizes.
@@ -205,6 +206,8 @@ def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_
     with_prob = n_features == N_FEATURES + 1
     if with_prob:
         names = names + ("pole_prob",)
+    if "pixel_context" in available:  # a context ranker's feature map (polenet.runtime.ranker.CONTEXT_OUTPUT)
+        names = names + ("pixel_context",)
     if not images_bgr:
         raise ValueError("no images given")
     shapes = {im.shape for im in images_bgr}

@@ -27,7 +27,7 @@ import numpy as np
 from polenet.runtime.features import (FEATURE_NAMES, PIXEL_SCORE, keep_segments, label_top_k, resample_labels,
                                       segment_features)
 
-__all__ = ["BOX_FEATURES", "Ranker", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
+__all__ = ["BOX_FEATURES", "CONTEXT_OUTPUT", "Ranker", "context_features", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
            "ranker_scores", "rank", "refine_boxes", "box_deltas", "scale_mask", "score_proposals", "soft_nms",
            "suppress", "suppression"]
 
@@ -37,6 +37,13 @@ MAX_DELTA = 3.0
 #: the features the ranker adds to the model's own (in this order, after them)
 BOX_FEATURES = ("log_height", "log_width", "log_aspect", "fill", "top", "bottom", "centre_x",
                 "prob_outside", "prob_frac_09", "cut", "prob_only", "model_logit")
+
+#: the graph output a context ranker reads (:func:`context_features`): the network's last feature map
+#: before its per-pixel head, ``(B, C, h, w)`` at a fraction of the working size
+CONTEXT_OUTPUT = "pixel_context"
+
+#: a context ranker's ring: the box grown by this much of its width / height on every side
+CONTEXT_RING = 0.5
 
 
 @dataclass(frozen=True)
@@ -65,8 +72,14 @@ class Ranker:
     #: :func:`paint`) is still reported, with its own mask, instead of dropped: the fit's held-out scoring
     #: keeps every survivor, and so does a detector that reports overlapping poles
     keep_covered: bool = False
+    #: the ranker also reads the network's feature map (output :data:`CONTEXT_OUTPUT`, this many channels;
+    #: 0: not), averaged over each proposal's box and the ring around it (:func:`context_features`), as
+    #: features after the others (:func:`feature_names`)
+    context: int = 0
 
     def __post_init__(self):
+        if not 0 <= self.context <= 1024:
+            raise ValueError(f"ranker context must be 0-1024 channels, got {self.context}")
         if not 0.0 <= self.soft_sigma <= 10.0:
             raise ValueError(f"ranker soft_sigma must be in [0, 10] (0: greedy NMS), got {self.soft_sigma}")
         for f in self.scales:
@@ -84,8 +97,9 @@ class Ranker:
             raise ValueError("a box-regressing ranker is a convolutional one (patch_size > 0)")
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"ranker threshold must be in (0, 1), got {self.threshold}")
-        if tuple(self.features) != feature_names():
-            raise ValueError(f"ranker features {list(self.features)} are not this runtime's {list(feature_names())}")
+        if tuple(self.features) != feature_names(self.context):
+            raise ValueError(f"ranker features {list(self.features)} are not this runtime's "
+                             f"{list(feature_names(self.context))}")
 
     @classmethod
     def from_metadata(cls, value) -> "Ranker":
@@ -94,7 +108,7 @@ class Ranker:
                    float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]), int(d.get("patch_size", 0)),
                    float(d.get("patch_context", 0.15)), bool(d.get("regress", False)),
                    tuple(float(f) for f in d.get("scales", ())), float(d.get("soft_sigma", 0.0)),
-                   bool(d.get("keep_covered", False)))
+                   bool(d.get("keep_covered", False)), int(d.get("context", 0)))
 
     def to_json(self) -> str:
         d = {"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
@@ -108,12 +122,52 @@ class Ranker:
             d["soft_sigma"] = self.soft_sigma
         if self.keep_covered:  # (older files and runtimes: no key, covered survivors dropped)
             d["keep_covered"] = True
+        if self.context:  # (older files and runtimes: no key, no feature map read)
+            d["context"] = self.context
         return json.dumps(d)
 
 
-def feature_names() -> tuple[str, ...]:
-    """The ranker's input features: the model's 11 (with the pixel score), then :data:`BOX_FEATURES`."""
-    return FEATURE_NAMES + (PIXEL_SCORE,) + BOX_FEATURES
+def feature_names(context: int = 0) -> tuple[str, ...]:
+    """The ranker's input features: the model's 11 (with the pixel score), then :data:`BOX_FEATURES`, then
+    for a context ranker of ``context`` channels each channel's mean over the box and over its ring
+    (:func:`context_features`)."""
+    ctx = tuple(f"context_box_{c}" for c in range(context)) + tuple(f"context_ring_{c}" for c in range(context))
+    return FEATURE_NAMES + (PIXEL_SCORE,) + BOX_FEATURES + ctx
+
+
+def context_features(fmap: np.ndarray, boxes: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Each box's mean of the feature map ``fmap`` ``(C, h, w)`` over the box and over its ring (the box
+    grown by :data:`CONTEXT_RING` of its size on every side, the box left out; the box's own mean where
+    the ring is off the map): ``(n, 2C)`` float32. ``boxes`` ``(n, 4)`` x0 y0 x1 y1 are in pixels of an
+    image of ``size`` = ``(W, H)``, which the map covers whole (its cells are ``W / w`` by ``H / h``
+    pixels); a box covers the cells its centre-sampled extent overlaps, at least one. Sums from one
+    integral image per channel: the cost does not grow with the boxes' size."""
+    f = np.asarray(fmap, np.float32)
+    if f.ndim != 3:
+        raise ValueError(f"a context map must be (C, h, w), got shape {f.shape}")
+    c, h, w = f.shape
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if not len(b):
+        return np.zeros((0, 2 * c), np.float32)
+    integral = np.zeros((c, h + 1, w + 1), np.float64)
+    np.cumsum(np.cumsum(f, 1, dtype=np.float64), 2, out=integral[:, 1:, 1:])
+    sx, sy = w / float(size[0]), h / float(size[1])
+
+    def cells(x0, y0, x1, y1):
+        a0 = np.clip(np.floor(x0 * sx), 0, w - 1).astype(np.int64)
+        b0 = np.clip(np.floor(y0 * sy), 0, h - 1).astype(np.int64)
+        a1 = np.maximum(np.clip(np.ceil(x1 * sx), 0, w).astype(np.int64), a0 + 1)
+        b1 = np.maximum(np.clip(np.ceil(y1 * sy), 0, h).astype(np.int64), b0 + 1)
+        total = integral[:, b1, a1] - integral[:, b0, a1] - integral[:, b1, a0] + integral[:, b0, a0]
+        return total, ((a1 - a0) * (b1 - b0)).astype(np.float64)
+
+    inner, n_in = cells(*b.T)
+    gw, gh = (b[:, 2] - b[:, 0]) * CONTEXT_RING, (b[:, 3] - b[:, 1]) * CONTEXT_RING
+    outer, n_out = cells(b[:, 0] - gw, b[:, 1] - gh, b[:, 2] + gw, b[:, 3] + gh)
+    ring_n = n_out - n_in
+    box_mean = inner / n_in
+    ring = np.where(ring_n > 0, (outer - inner) / np.maximum(ring_n, 1.0), box_mean)
+    return np.concatenate([box_mean.T, ring.T], 1).astype(np.float32)
 
 
 @dataclass
@@ -135,7 +189,8 @@ def _logit(p: np.ndarray) -> np.ndarray:
 
 def make_proposals(labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, segment_mask: np.ndarray,
                    pole_prob: np.ndarray, ranker: Ranker, score_fn: Callable[[np.ndarray], np.ndarray],
-                   top_k: int, min_area: int, extra: list[dict] = ()) -> Proposals:
+                   top_k: int, min_area: int, extra: list[dict] = (), context: np.ndarray | None = None
+                   ) -> Proposals:
     """The model's segments (``labels``, ``stats``, ``scores``) and the cut masks' components, described.
 
     ``score_fn`` is the model's classifier on its features (:func:`~polenet.runtime.features.score_segments`).
@@ -143,7 +198,15 @@ def make_proposals(labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, se
     ``segment_mask``, ``pole_prob``; ``ranker.scales``): their segments and cut components, each labelled
     at its own size (``min_area`` scaled by the area ratio) and brought to this size, join the proposals
     as new ones (described and scored here, as the cut ones are).
+    ``context``: the network's feature map ``(C, h, w)`` (output :data:`CONTEXT_OUTPUT`), which a context
+    ranker (``ranker.context`` = C) needs: :func:`context_features` of every proposal's box join its features.
     """
+    if ranker.context:
+        if context is None:
+            raise ValueError(f"this ranker reads the network's {CONTEXT_OUTPUT} map: pass it")
+        if np.ndim(context) != 3 or np.shape(context)[0] != ranker.context:
+            raise ValueError(f"the ranker reads {ranker.context} context channels, the map is "
+                             f"{np.shape(context)}")
     prob = np.asarray(pole_prob, np.float32)
     h, w = labels.shape
     seg = np.asarray(segment_mask) > 0
@@ -194,8 +257,11 @@ def make_proposals(labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, se
             feats.append(np.concatenate([f[i], extra]))
             own.append(sc[i])
     n_f = len(feature_names())
-    return Proposals(images, np.array(src, np.int64), np.array(ids, np.int64), np.array(boxes, float).reshape(-1, 4),
-                     np.array(feats, np.float32).reshape(-1, n_f), np.array(own, np.float64))
+    boxes = np.array(boxes, float).reshape(-1, 4)
+    feats = np.array(feats, np.float32).reshape(-1, n_f)
+    if ranker.context:
+        feats = np.concatenate([feats, context_features(context, boxes, (w, h))], 1)
+    return Proposals(images, np.array(src, np.int64), np.array(ids, np.int64), boxes, feats, np.array(own, np.float64))
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
@@ -354,15 +420,16 @@ def refine_boxes(boxes: np.ndarray, deltas: np.ndarray, size: tuple[int, int]) -
 def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: np.ndarray,
          segment_mask: np.ndarray, pole_prob: np.ndarray, score_fn: Callable[[np.ndarray], np.ndarray],
          top_k: int, min_area: int, image: np.ndarray | None = None, white_level: float = 255.0,
-         extra: list[dict] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, dict]:
+         extra: list[dict] = (), context: np.ndarray | None = None
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, dict]:
     """One image's segments replaced by its ranked, suppressed and painted proposals (module doc):
     ``labels``, ``stats``, ``scores``, for a box-regressing ranker each segment's refined box ``(n, 4)``
     (else ``None``; suppression then runs on the refined boxes), and :func:`paint`'s own masks of the
     covered survivors (``ranker.keep_covered``; else empty). ``image`` (at the labels' size) and its
     ``white_level`` are needed by a convolutional ranker; ``extra``: the model's outputs at
-    ``ranker.scales`` (:func:`make_proposals`)."""
+    ``ranker.scales`` and ``context``: the network's feature map of a context ranker (:func:`make_proposals`)."""
     props = make_proposals(labels, stats, scores, segment_mask, pole_prob, ranker, score_fn, top_k, min_area,
-                           extra)
+                           extra, context)
     s, boxes = score_proposals(model, ranker, props, pole_prob, image, white_level)
     _, labels, stats, scores, index, own = suppress(props, s, boxes, ranker, min_area)
     return (labels, stats, scores, (boxes[index].astype(np.int64).reshape(-1, 4) if ranker.regress else None),
