@@ -50,8 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from polenet.errors import InputError
-from polenet.runtime.ranker import (CONTEXT_OUTPUT, MAX_DELTA, Ranker, box_deltas, feature_names, make_proposals, patches,
-                                    refine_boxes, suppression)
+from polenet.runtime.ranker import (CONTEXT_OUTPUT, MAX_DELTA, Ranker, box_deltas, feature_names, make_proposals,
+                                    patches, refine_boxes, suppression)
 
 log = logging.getLogger(__name__)
 

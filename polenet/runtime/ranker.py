@@ -27,9 +27,9 @@ import numpy as np
 from polenet.runtime.features import (FEATURE_NAMES, PIXEL_SCORE, keep_segments, label_top_k, resample_labels,
                                       segment_features)
 
-__all__ = ["BOX_FEATURES", "CONTEXT_OUTPUT", "Ranker", "context_features", "Proposals", "feature_names", "make_proposals", "nms", "paint", "patches",
-           "ranker_scores", "rank", "refine_boxes", "box_deltas", "scale_mask", "score_proposals", "soft_nms",
-           "suppress", "suppression"]
+__all__ = ["BOX_FEATURES", "CONTEXT_OUTPUT", "Ranker", "Proposals", "context_features", "feature_names",
+           "make_proposals", "nms", "paint", "patches", "ranker_scores", "rank", "refine_boxes", "box_deltas",
+           "scale_mask", "score_proposals", "soft_nms", "suppress", "suppression"]
 
 #: a regressed box edge moves by at most this many of the proposal's width / height
 MAX_DELTA = 3.0
