@@ -20,7 +20,7 @@ from polenet import Detector
 from polenet.data.dataset import load_dataset
 from polenet.evaluate.matching import box_iou_matrix
 from polenet.imageio import read_image, white_level
-from polenet.runtime.ranker import make_proposals
+from polenet.runtime.ranker import CONTEXT_OUTPUT, make_proposals
 
 
 def proposal_boxes(det: Detector, img: np.ndarray, wl: float, side: int) -> np.ndarray:
@@ -29,7 +29,7 @@ def proposal_boxes(det: Detector, img: np.ndarray, wl: float, side: int) -> np.n
     outs, s = det.perceive([img], wl)
     o = outs[0]
     p = make_proposals(o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"], det.ranker,
-                       det.score_features, det.top_k, det.min_area, context=o.get("pixel_context"))
+                       det.score_features, det.top_k, det.min_area, context=o.get(CONTEXT_OUTPUT))
     return p.boxes / s
 
 

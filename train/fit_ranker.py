@@ -1039,6 +1039,9 @@ def join(args, src) -> int:
     working size, ``args.cache`` as for a fit); written to ``args.out`` like a fit."""
     import dataclasses
 
+    def settings(r):  # what members must share: members with and without context features join
+        return dataclasses.replace(r, features=feature_names(), context=0)
+
     nets, infos, probe, work_side, own = [], [], None, None, None
     for f in args.join:
         got, rk, info, ws = patch_rankers_of(f)
@@ -1047,9 +1050,7 @@ def join(args, src) -> int:
             if network_digest(f) != own:
                 raise InputError(f, f"its ranker was fitted on another network than {args.model}'s")
         rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5, soft_sigma=0.0, keep_covered=False)
-        plain = dataclasses.replace(rk, features=feature_names(), context=0)  # members with and without context
-        if probe is not None and (plain, ws) != (dataclasses.replace(probe, features=feature_names(), context=0),
-                                                 work_side):
+        if probe is not None and (settings(rk), ws) != (settings(probe), work_side):
             raise InputError(f, f"its proposal or patch settings or working size differ from {args.join[0]}'s")
         if rk.context and rk.context != context_channels(src):
             raise InputError(f, f"its ranker reads {rk.context} context channels; {args.model} has "

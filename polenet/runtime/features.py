@@ -151,6 +151,9 @@ def segment_features(labels: np.ndarray, k: int, stats: np.ndarray | None = None
 
 
 #: the uint8 maps of the format-1 graph layout (``polenet export --maps all``), in output order
+#: a context ranker's feature map output (:mod:`polenet.runtime.ranker`), fetched with the maps where a file has it
+CONTEXT_OUTPUT = "pixel_context"
+
 MAP_OUTPUTS = ("segment_mask", "colour_mask", "edges", "vlines", "hlines")
 #: the uint8 maps each graph layout (metadata ``polenet_format``) outputs; format 2, what ``polenet export``
 #: writes by default, computes only what the detector reads (``pole_prob`` besides, for pixel_score models)
@@ -206,8 +209,8 @@ def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_
     with_prob = n_features == N_FEATURES + 1
     if with_prob:
         names = names + ("pole_prob",)
-    if "pixel_context" in available:  # a context ranker's feature map (polenet.runtime.ranker.CONTEXT_OUTPUT)
-        names = names + ("pixel_context",)
+    if CONTEXT_OUTPUT in available:
+        names = names + (CONTEXT_OUTPUT,)
     if not images_bgr:
         raise ValueError("no images given")
     shapes = {im.shape for im in images_bgr}

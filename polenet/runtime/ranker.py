@@ -24,8 +24,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from polenet.runtime.features import (FEATURE_NAMES, PIXEL_SCORE, keep_segments, label_top_k, resample_labels,
-                                      segment_features)
+from polenet.runtime.features import (CONTEXT_OUTPUT, FEATURE_NAMES, PIXEL_SCORE, keep_segments, label_top_k,
+                                      resample_labels, segment_features)
 
 __all__ = ["BOX_FEATURES", "CONTEXT_OUTPUT", "Ranker", "Proposals", "context_features", "feature_names",
            "make_proposals", "nms", "paint", "patches", "ranker_scores", "rank", "refine_boxes", "box_deltas",
@@ -38,9 +38,8 @@ MAX_DELTA = 3.0
 BOX_FEATURES = ("log_height", "log_width", "log_aspect", "fill", "top", "bottom", "centre_x",
                 "prob_outside", "prob_frac_09", "cut", "prob_only", "model_logit")
 
-#: the graph output a context ranker reads (:func:`context_features`): the network's last feature map
-#: before its per-pixel head, ``(B, C, h, w)`` at a fraction of the working size
-CONTEXT_OUTPUT = "pixel_context"
+# CONTEXT_OUTPUT (from features): the graph output a context ranker reads (:func:`context_features`), the
+# network's last feature map before its per-pixel head, ``(B, C, h, w)`` at a fraction of the working size
 
 #: a context ranker's ring: the box grown by this much of its width / height on every side
 CONTEXT_RING = 0.5
