@@ -23,7 +23,10 @@ same network, with the same proposal settings) joined as one ensemble (:func:`jo
 the two views averaged (:func:`ranker_ensemble`). ``--keep-covered`` (any fit or join; with ``--join`` one
 file suffices): the file tells the detector to report a suppression survivor that painting leaves without
 pixels with its own mask (metadata ``ranker.keep_covered``), as the held-out scoring here counts every
-survivor.
+survivor. ``--scales`` and ``--flip`` with ``--join`` (one file suffices): test-time views for the members,
+the network also run at those sizes and on the mirrored photo (metadata ``ranker.scales``, ``ranker.flip``),
+the suppression and threshold chosen on the held-out fifth collected with them. A join fits nothing: it
+collects the held-out fifth alone (or takes it from a cache of every photo).
 
 ``--fold-model A --fold-model B ...`` (K files): out-of-fold proposals. File k is the model trained
 without fold k of K of the data (``polenet train ... --data.fold k/K``, folds by photo,
@@ -86,11 +89,17 @@ def photo_proposals(det, ranker: Ranker, item) -> tuple[dict, float, object, np.
     return o, wl, p, gt
 
 
+def is_held(group: str) -> bool:
+    """Whether the photo group ``group`` is in the held-out fifth (:func:`_split`)."""
+    return int(hashlib.md5(group.encode()).hexdigest(), 16) % 5 == 0
+
+
 def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | None = None,
-            fold_models: tuple[str, ...] = ()) -> list[dict]:
+            fold_models: tuple[str, ...] = (), held_only: bool = False) -> list[dict]:
     """Per labelled image: proposal ``boxes``, ``features``, best ``iou`` with a labelled pole and that
     pole's box ``gt_box``, the labelled ``gt`` boxes (all at the model's working size), the working
-    ``size`` (w, h) and the photo's ``group`` name.
+    ``size`` (w, h) and the photo's ``group`` name. ``held_only``: the held-out fifth's images alone
+    (what a ``--join`` scores).
 
     With ``fold_models`` (K files, K >= 2) each image is run through the one trained without its fold
     instead of ``model`` (out of fold: image of source ``s`` through file ``fold_of(s, K)``, the folds of
@@ -111,6 +120,9 @@ def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | No
     for path in datasets:
         ds = load_dataset(path)
         for item in ds:
+            group = re.split(r"\.rf\.", _relative(item.path, ds.root))[0]
+            if held_only and not is_held(group):
+                continue
             source = pooled_source(path, item.source) if len(datasets) > 1 else item.source
             det = dets[fold_of(source, len(dets))] if fold_models else dets[0]
             o, wl, p, gt = photo_proposals(det, ranker, item)
@@ -121,7 +133,7 @@ def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | No
                 iou, gt_box = np.zeros(len(p.boxes)), np.zeros((len(p.boxes), 4))
             h, w = o["labels"].shape
             it = {"boxes": p.boxes, "features": p.features, "iou": iou, "gt": gt, "gt_box": gt_box, "size": (w, h),
-                  "group": re.split(r"\.rf\.", _relative(item.path, ds.root))[0]}
+                  "group": group}
             if ranker.patch_size:
                 it["patches"] = patches(o["image"], wl, o["pole_prob"], p, ranker.patch_size,
                                         ranker.patch_context)
@@ -156,32 +168,39 @@ def _cache_key(model_sha256: str, datasets: list[str], ranker: Ranker, work_side
             "cuts": list(ranker.cuts), "prob_cuts": list(ranker.prob_cuts), "patch_size": ranker.patch_size,
             "patch_context": ranker.patch_context, "scales": list(ranker.scales), "work_side": work_side,
             **({"fold_models": list(fold_sha256)} if fold_sha256 else {}),
-            **({"context": ranker.context} if ranker.context else {})}
+            **({"context": ranker.context} if ranker.context else {}),
+            **({"flip": True} if ranker.flip else {})}
 
 
 def cached_collect(model: str, model_sha256: str, datasets: list[str], ranker: Ranker, work_side: int | None,
-                   cache: str | os.PathLike | None, fold_models: tuple[str, ...] = ()) -> list[dict]:
+                   cache: str | os.PathLike | None, fold_models: tuple[str, ...] = (),
+                   held_only: bool = False) -> list[dict]:
     """:func:`collect`, kept in ``cache`` (a pickle this tool writes; read only where its key -- the model's
     hash, the data, the proposal settings -- is this call's, collected again and rewritten otherwise). A
     fit on the same proposals then skips the collection (the slow part at large working sizes). The
-    cache is derived data: an unreadable one is collected again, not an error."""
+    cache is derived data: an unreadable one is collected again, not an error. ``held_only``
+    (:func:`collect`): a cache of every image serves too (its held-out fifth taken)."""
     import pickle
 
     from polenet.atomic import atomic_path
 
     if cache is None:
-        return collect(model, datasets, ranker, work_side, fold_models)
+        return collect(model, datasets, ranker, work_side, fold_models, held_only)
     from polenet.runtime.model import OnnxModel
-    key = _cache_key(model_sha256, datasets, ranker, work_side,
-                     tuple(OnnxModel.load(f).sha256 for f in fold_models))
+    full = _cache_key(model_sha256, datasets, ranker, work_side,
+                      tuple(OnnxModel.load(f).sha256 for f in fold_models))
+    key = full | {"held_only": True} if held_only else full
     path = Path(cache)
     if path.is_file():
         try:
             with open(path, "rb") as fh:
                 stored = pickle.load(fh)
-            if stored.get("key") == key:
-                log.info("%s: %d images' proposals from the cache", path, len(stored["items"]))
-                return stored["items"]
+            if stored.get("key") in (key, full):
+                items = stored["items"]
+                if held_only and stored["key"] == full:
+                    items = [it for it in items if is_held(it["group"])]
+                log.info("%s: %d images' proposals from the cache", path, len(items))
+                return items
             log.info("%s: made for other proposals (model, data or settings): collecting again", path)
         except Exception as exc:  # noqa: BLE001 - derived data: any failure to read it means collect again
             log.warning("%s: unreadable cache (%s): collecting again", path, str(exc).splitlines()[0][:120]
@@ -191,7 +210,7 @@ def cached_collect(model: str, model_sha256: str, datasets: list[str], ranker: R
     parent = next((q for q in path.absolute().parents if q.exists()), None)
     if parent is not None and not (parent.is_dir() and os.access(parent, os.W_OK)):
         raise InputError(path, f"cannot write the cache here ({parent} is not a writable folder)")
-    items = collect(model, datasets, ranker, work_side, fold_models)
+    items = collect(model, datasets, ranker, work_side, fold_models, held_only)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             pickle.dump({"key": key, "items": items}, fh, protocol=pickle.HIGHEST_PROTOCOL)
@@ -864,6 +883,10 @@ def main(argv: list[str] | None = None) -> int:
                          "epochs instead of staying constant (needs --patches)")
     ap.add_argument("--ensemble", type=int, default=1, metavar="K",
                     help="fit K convolutional rankers (seeds seed..seed+K-1) and store their mean (needs --patches)")
+    ap.add_argument("--flip", action="store_true",
+                    help="also run the model on the mirrored (left-right) image, at the working size and at each of "
+                         "--scales, and add those proposals mirrored back (metadata ranker.flip); with --join, as "
+                         "--scales there, a test-time view of the members (then one file is enough)")
     ap.add_argument("--join", action="append", default=[], metavar="FILE",
                     help="instead of fitting, join the convolutional rankers of these files (repeat it, two or "
                          "more; each fitted by this tool on MODEL with the same proposal and patch settings and "
@@ -888,15 +911,17 @@ def main(argv: list[str] | None = None) -> int:
                          "here counts every survivor; with --join one file is enough")
     args = ap.parse_args(argv)
     fitting = [f for f, on in (("--patches", args.patches), ("--regress", args.regress), ("--spatial", args.spatial),
-                               ("--scales", args.scales), ("--work-side", args.work_side),
+                               ("--work-side", args.work_side),
                                ("--ensemble", args.ensemble != 1), ("--photometric", args.photometric),
                                ("--prob-jitter", args.prob_jitter), ("--patch-backbone", args.patch_backbone),
                                ("--backbone-side", args.backbone_side),
                                ("--iou-target", args.iou_target), ("--cosine", args.cosine),
                                ("--cuts", args.cuts != ap.get_default("cuts")),
                                ("--prob-cuts", args.prob_cuts != ap.get_default("prob_cuts"))) if on]
-    if args.join and (len(args.join) < 2 - (args.mirror or args.soft_nms or args.keep_covered) or fitting):
-        ap.error("--join takes two or more files (one with --mirror, --soft-nms or --keep-covered) and reads the "
+    views = bool(args.scales or args.flip)
+    if args.join and (len(args.join) < 2 - (args.mirror or args.soft_nms or args.keep_covered or views) or fitting):
+        ap.error("--join takes two or more files (one with --mirror, --soft-nms, --keep-covered, --scales or --flip) "
+                 "and reads the "
                  "ranker's settings "
                  "from them"
                  + (f"; without {', '.join(fitting)}" if fitting else f", got {len(args.join)}"))
@@ -909,7 +934,7 @@ def main(argv: list[str] | None = None) -> int:
         prob_cuts = tuple(float(t) for t in args.prob_cuts.split(",") if t.strip())
         scales = tuple(float(t) for t in args.scales.split(",") if t.strip())
         probe = Ranker(cuts, prob_cuts, 0.5, 0.5, feature_names(), args.patches, args.patch_context, args.regress,
-                       scales)
+                       scales, flip=args.flip)
     except ValueError as exc:
         ap.error(f"--cuts / --prob-cuts / --patches / --scales: {exc}")
     if len(args.fold_model) == 1:
@@ -965,7 +990,8 @@ def main(argv: list[str] | None = None) -> int:
                 if (soft := _best_soft(held, "patch ranker", a)) is not None:
                     a, f1, thr, sigma = soft
             ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(ctx),
-                            args.patches, args.patch_context, args.regress, scales, sigma, args.keep_covered, ctx)
+                            args.patches, args.patch_context, args.regress, scales, sigma, args.keep_covered, ctx,
+                            args.flip)
             info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {
                 "patches": args.patches, "regress": args.regress, "ensemble": args.ensemble, "spatial": args.spatial,
                 "photometric": args.photometric, "work_side": args.work_side, "iou_target": args.iou_target,
@@ -984,7 +1010,7 @@ def main(argv: list[str] | None = None) -> int:
             best = _best_nms(held, f"epochs {ep}", best, ep)
         a, f1, thr, n_iou, ep = best
         ranker = Ranker(cuts, prob_cuts, n_iou, float(np.clip(thr, 0.01, 0.99)), feature_names(ctx), scales=scales,
-                        keep_covered=args.keep_covered, context=ctx)
+                        keep_covered=args.keep_covered, context=ctx, flip=args.flip)
         info = _info(args, items, held, fit_items, ep, a, f1, base, src) | {"hidden": args.hidden}
         add_branch(Path(src.path), Path(args.out), norm, states[ep], ranker, info, work_side=args.work_side)
     except InputError as exc:
@@ -993,13 +1019,13 @@ def main(argv: list[str] | None = None) -> int:
     return _report(args, info, base, a, ranker, n_iou)
 
 
-def _split(items: list[dict], data: str) -> tuple[list[dict], list[dict], tuple]:
+def _split(items: list[dict], data: str, held_only: bool = False) -> tuple[list[dict], list[dict], tuple]:
     """Four fifths to fit on and the held-out fifth (by the image's group, so a photo's ``.rf.`` copies
     stay together), and the held-out AP50 of the model's own score (each held item's ``own``)."""
-    hold = [int(hashlib.md5(it["group"].encode()).hexdigest(), 16) % 5 == 0 for it in items]
+    hold = [is_held(it["group"]) for it in items]
     fit_items = [it for it, h in zip(items, hold) if not h]
     held = [it for it, h in zip(items, hold) if h]
-    if not held or not fit_items:
+    if not held or not (fit_items or held_only):
         raise InputError(data, f"too few labelled images to split ({len(items)})")
     at = feature_names().index("model_logit")  # (a context ranker's map features come after it)
     for it in held:
@@ -1063,8 +1089,13 @@ def join(args, src) -> int:
         probe, work_side = rk, ws
         nets += got
         infos.append(info)
-    items = cached_collect(args.model, src.sha256, args.data, probe, work_side, args.cache, tuple(args.fold_model))
-    fit_items, held, base = _split(items, args.data[0])
+    if args.scales or args.flip:  # test-time views of the members: the held-out fifth collected with them
+        probe = dataclasses.replace(probe, scales=tuple(float(t) for t in args.scales.split(",") if t.strip())
+                                    or probe.scales, flip=args.flip or probe.flip)
+    # (a join fits nothing: the held-out fifth alone is collected, or taken from a cache of every image)
+    items = cached_collect(args.model, src.sha256, args.data, probe, work_side, args.cache, tuple(args.fold_model),
+                           held_only=True)
+    fit_items, held, base = _split(items, args.data[0], held_only=True)
     net = ranker_ensemble(nets, args.mirror)
     score_held(net, held)
     a, f1, thr, n_iou = _best_nms(held, f"ensemble of {len(nets)} joined" + (", mirrored views" if args.mirror else ""),
@@ -1079,7 +1110,10 @@ def join(args, src) -> int:
         "members": [{k: i.get(k) for k in ("seed", "epochs", "held_out_ap50")} for i in infos],
         "patches": probe.patch_size, "regress": probe.regress, "work_side": work_side, "soft_nms": sigma,
         "backbone_side": int(infos[0].get("backbone_side") or 0)}
-    del info["seed"]  # the members' own, above: this command fitted nothing
+    for k in ("seed", "proposals", "positives"):  # the members' own: this command fitted nothing
+        del info[k]
+    if ranker.scales or ranker.flip:
+        info |= {"scales": list(ranker.scales), "flip": ranker.flip}
     add_branch(Path(src.path), Path(args.out), None, None, ranker, info,
                sub=patch_branch_proto(net, len(feature_names(probe.context)), probe.patch_size), work_side=work_side)
     return _report(args, info, base, a, ranker, n_iou)

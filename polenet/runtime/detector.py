@@ -67,6 +67,19 @@ class _Segments:
         return [x, y, x + w, y + h]
 
 
+def _unflip(out: dict) -> dict:
+    """A mirrored image's perception (:meth:`Detector.perceive`'s dict) mirrored back: labels, stats and the
+    maps a ranker's proposals read."""
+    labels = np.ascontiguousarray(out["labels"][:, ::-1])
+    stats = np.array(out["stats"], np.int64, copy=True).reshape(-1, 5)
+    stats[:, 0] = labels.shape[1] - stats[:, 0] - stats[:, 2]
+    back = dict(out, labels=labels, stats=stats)
+    for k in ("segment_mask", "pole_prob"):
+        if k in out:
+            back[k] = np.ascontiguousarray(out[k][:, ::-1])
+    return back
+
+
 def _stored(model: OnnxModel, key: str, parse):
     """A runtime part the model's metadata ``key`` stores, read by ``parse``; ``None`` where there is none.
     Unreadable metadata is an ``InputError`` naming the file."""
@@ -242,10 +255,15 @@ class Detector:
         the working size ``outs`` came at: per scale, per image, :meth:`perceive`'s dict, for the
         ranker's proposals (empty without)."""
         ranker = ranker if ranker is not None else self.ranker
-        if ranker is None or not ranker.scales:
+        if ranker is None or not (ranker.scales or ranker.flip):
             return []
         side = max(outs[0]["labels"].shape)
-        return [self.perceive(images, wl, side=max(16, int(round(f * side))))[0] for f in ranker.scales]
+        views = [self.perceive(images, wl, side=max(16, int(round(f * side))))[0] for f in ranker.scales]
+        if ranker.flip:
+            mirrored = [cv2.flip(im, 1) for im in images]
+            for f in (1.0,) + tuple(ranker.scales):
+                views.append([_unflip(o) for o in self.perceive(mirrored, wl, side=max(16, int(round(f * side))))[0]])
+        return views
 
     def score_features(self, features: np.ndarray) -> np.ndarray:
         """The model's own classifier on segment features."""

@@ -75,6 +75,9 @@ class Ranker:
     #: 0: not), averaged over each proposal's box and the ring around it (:func:`context_features`), as
     #: features after the others (:func:`feature_names`)
     context: int = 0
+    #: the network also run on the mirrored image (left-right), at the working size and at each of
+    #: ``scales``: those proposals mirrored back join the others as :func:`make_proposals`' ``extra``
+    flip: bool = False
 
     def __post_init__(self):
         if not 0 <= self.context <= 1024:
@@ -107,7 +110,7 @@ class Ranker:
                    float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]), int(d.get("patch_size", 0)),
                    float(d.get("patch_context", 0.15)), bool(d.get("regress", False)),
                    tuple(float(f) for f in d.get("scales", ())), float(d.get("soft_sigma", 0.0)),
-                   bool(d.get("keep_covered", False)), int(d.get("context", 0)))
+                   bool(d.get("keep_covered", False)), int(d.get("context", 0)), bool(d.get("flip", False)))
 
     def to_json(self) -> str:
         d = {"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
@@ -123,6 +126,8 @@ class Ranker:
             d["keep_covered"] = True
         if self.context:  # (older files and runtimes: no key, no feature map read)
             d["context"] = self.context
+        if self.flip:  # (older files and runtimes: no key, no mirrored run)
+            d["flip"] = True
         return json.dumps(d)
 
 
@@ -194,7 +199,7 @@ def make_proposals(labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, se
 
     ``score_fn`` is the model's classifier on its features (:func:`~polenet.runtime.features.score_segments`).
     ``extra``: the model's outputs at other working sizes (dicts with ``labels``, ``stats``,
-    ``segment_mask``, ``pole_prob``; ``ranker.scales``): their segments and cut components, each labelled
+    ``segment_mask``, ``pole_prob``; ``ranker.scales`` and ``ranker.flip``): their segments and cut components, each labelled
     at its own size (``min_area`` scaled by the area ratio) and brought to this size, join the proposals
     as new ones (described and scored here, as the cut ones are).
     ``context``: the network's feature map ``(C, h, w)`` (output :data:`CONTEXT_OUTPUT`), which a context

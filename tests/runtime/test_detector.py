@@ -389,6 +389,7 @@ def test_a_ranker_with_extra_scales_runs_and_adds_their_proposals(demo, tmp_path
     plain = Detector.load("photos")
     r = json.loads(plain.ranker.to_json())
     r["scales"] = [0.5]
+    r.pop("flip", None)  # (the shipped file's mirrored views: tests/runtime/test_ranker.py)
     det = Detector.load(_with_metadata("photos", tmp_path / "photos-ms.onnx", ranker=json.dumps(r)))
     assert det.ranker == Ranker.from_metadata(r)
     outs, _ = det.perceive([left], 255.0)

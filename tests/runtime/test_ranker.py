@@ -184,6 +184,45 @@ def test_proposals_of_another_scale_join_at_the_working_size():
         _ranker(scales=(1.0,))
 
 
+def test_the_mirrored_view_comes_back_unmirrored():
+    """``Ranker.flip``: the network also run on the left-right mirrored photo; its segments, their stats and
+    the maps the proposals read come back in the photo's own columns (the mirrored run's outputs flipped),
+    one view per working size and extra scale, and its proposals join the others'."""
+    import dataclasses
+
+    from polenet.runtime.ranker import make_proposals as proposals
+
+    from polenet.evaluate.peer import synthetic_pair
+
+    img = synthetic_pair()[0]  # a pole the photos network sees
+    det = Detector.load("photos")
+    det.work_side = 320  # (small: the test's time)
+    assert Ranker.from_metadata(dataclasses.replace(det.ranker, flip=True).to_json()).flip
+    plain = dataclasses.replace(det.ranker, flip=False, scales=())
+    outs, _ = det.perceive([img], 255.0)
+    assert det.extra_scales([img], 255.0, outs, plain) == []
+    for scales in ((), (0.5,)):
+        views = det.extra_scales([img], 255.0, outs, dataclasses.replace(plain, flip=True, scales=scales))
+        assert len(views) == 1 + 2 * len(scales)
+        side = max(outs[0]["labels"].shape)
+        for f, v in zip((1.0,) + scales, views[len(scales):]):
+            mirrored, _ = det.perceive([cv2.flip(img, 1)], 255.0, side=max(16, round(f * side)))
+            got, ref = v[0], mirrored[0]
+            np.testing.assert_array_equal(got["pole_prob"], ref["pole_prob"][:, ::-1])
+            np.testing.assert_array_equal(got["segment_mask"], ref["segment_mask"][:, ::-1])
+            np.testing.assert_array_equal(got["labels"], ref["labels"][:, ::-1])
+            for i, (x, y, bw, bh, area) in enumerate(got["stats"]):  # each segment's box, from its pixels
+                ys, xs = np.nonzero(got["labels"] == i + 1)
+                assert (x, y, bw, bh, area) == (xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1, len(xs))
+    o = outs[0]
+    args = (o["labels"], o["stats"], o["scores"], o["segment_mask"], o["pole_prob"])
+    alone = proposals(*args, plain, det.score_features, det.top_k, det.min_area)
+    views = det.extra_scales([img], 255.0, outs, dataclasses.replace(plain, flip=True))
+    both = proposals(*args, plain, det.score_features, det.top_k, det.min_area, [v[0] for v in views])
+    assert len(both.boxes) > len(alone.boxes)
+    np.testing.assert_array_equal(both.boxes[:len(alone.boxes)], alone.boxes)
+
+
 @pytest.fixture(scope="module")
 def ranked(tmp_path_factory) -> tuple[Path, dict, dict, Ranker]:
     """The shipped photos network with a ranker branch of known weights."""
@@ -750,6 +789,13 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
     kc = tmp_path / "kc.onnx"  # --keep-covered: one file, the flag stored
     assert main(base[:-1] + [str(kc), "--join", str(files[0]), "--keep-covered"]) == 0
     assert Ranker.from_metadata(OnnxModel.load(str(kc)).metadata["ranker"]).keep_covered
+    views = tmp_path / "views.onnx"  # --flip / --scales: test-time views of one file, collected and chosen with them
+    assert main(base[:-1] + [str(views), "--join", str(files[0]), "--flip", "--scales", "0.5"]) == 0
+    vm = OnnxModel.load(str(views))
+    got = Ranker.from_metadata(vm.metadata["ranker"])
+    assert got.flip and got.scales == (0.5,) and got.prob_cuts == (0.5,)
+    assert vm.metadata["ranker_fit"]["flip"] is True and vm.metadata["ranker_fit"]["scales"] == [0.5]
+    assert vm.metadata["ranker_fit"]["images"] == vm.metadata["ranker_fit"]["held_out_images"]  # held-out only
     assert main(base + ["--join", str(files[1]), "--mirror"]) == 0  # one file, both views of each patch
     model = OnnxModel.load(str(out))
     assert model.metadata["ranker_fit"]["mirror"] is True
