@@ -964,7 +964,7 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(src.path, f"--context needs a {CONTEXT_OUTPUT} output: python -m polenet.export.context "
                                        f"{args.model} OUT writes a copy with it")
         if args.join:
-            return join(args, src)
+            return join(args, src, scales)
         if ctx:
             import dataclasses
             probe = dataclasses.replace(probe, features=feature_names(ctx), context=ctx)
@@ -1058,11 +1058,12 @@ def network_digest(path) -> str:
     return h.hexdigest()
 
 
-def join(args, src) -> int:
+def join(args, src, scales: tuple[float, ...] = ()) -> int:
     """``--join``: the convolutional rankers of ``args.join``'s files as one ensemble on ``src``'s network
     (:func:`ranker_ensemble` of every member, an ensemble file's members each), its NMS IoU and threshold
     chosen on the held-out fifth of ``args.data`` (collected with the files' own proposal settings and
-    working size, ``args.cache`` as for a fit); written to ``args.out`` like a fit."""
+    working size, ``args.cache`` as for a fit); written to ``args.out`` like a fit. ``scales`` (``--scales``,
+    parsed) and ``args.flip``: the members' test-time views, in place of their files' own."""
     import dataclasses
 
     def settings(r):  # what members must share: members with and without context features join
@@ -1089,9 +1090,8 @@ def join(args, src) -> int:
         probe, work_side = rk, ws
         nets += got
         infos.append(info)
-    if args.scales or args.flip:  # test-time views of the members: the held-out fifth collected with them
-        probe = dataclasses.replace(probe, scales=tuple(float(t) for t in args.scales.split(",") if t.strip())
-                                    or probe.scales, flip=args.flip or probe.flip)
+    if scales or args.flip:  # test-time views of the members: the held-out fifth collected with them
+        probe = dataclasses.replace(probe, scales=scales or probe.scales, flip=args.flip or probe.flip)
     # (a join fits nothing: the held-out fifth alone is collected, or taken from a cache of every image)
     items = cached_collect(args.model, src.sha256, args.data, probe, work_side, args.cache, tuple(args.fold_model),
                            held_only=True)

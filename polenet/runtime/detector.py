@@ -258,11 +258,11 @@ class Detector:
         if ranker is None or not (ranker.scales or ranker.flip):
             return []
         side = max(outs[0]["labels"].shape)
-        views = [self.perceive(images, wl, side=max(16, int(round(f * side))))[0] for f in ranker.scales]
-        if ranker.flip:
+        sides = [max(16, int(round(f * side))) for f in ranker.scales]
+        views = [self.perceive(images, wl, side=s)[0] for s in sides]
+        if ranker.flip:  # the mirrored image at the working size, then at each scale
             mirrored = [cv2.flip(im, 1) for im in images]
-            for f in (1.0,) + tuple(ranker.scales):
-                views.append([_unflip(o) for o in self.perceive(mirrored, wl, side=max(16, int(round(f * side))))[0]])
+            views += [[_unflip(o) for o in self.perceive(mirrored, wl, side=s)[0]] for s in [max(16, side)] + sides]
         return views
 
     def score_features(self, features: np.ndarray) -> np.ndarray:
