@@ -5,6 +5,9 @@ this loads every model given in one process and runs them in turn, round after r
 (the built-in 768x494 pair of ``polenet bench speed`` unless a pair and calibration are given)::
 
     python benchmarks/detector_ab.py stereo-fast runs/lite/stereo-lite.onnx --rounds 30
+
+A model named with the suffix ``:whole`` runs with the right image's network window off
+(``Detector(right_window=False)``: both images whole, in one batch), e.g. ``stereo-fast stereo-fast:whole``.
 """
 from __future__ import annotations
 
@@ -37,7 +40,7 @@ def main() -> None:
         from polenet.evaluate.speed import default_rig
 
         (left, right), rig = synthetic_pair(), default_rig()
-    dets = {m: Detector.load(m) for m in args.models}
+    dets = {m: Detector.load(m.removesuffix(":whole"), right_window=not m.endswith(":whole")) for m in args.models}
     for d in dets.values():
         for _ in range(args.warmup):
             d.detect(left, right, rig)

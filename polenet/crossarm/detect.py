@@ -293,13 +293,14 @@ def find_holes(gray: np.ndarray, bbox: tuple[int, int, int, int], band_line: np.
         blackhat = blackhat_image[py0:py1, px0:px1]
     else:
         blackhat = hole_blackhat(roi, hole_px)
-    # inside the band only
-    vv, uu = np.mgrid[py0:py1, px0:px1]
+    # inside the band only (image columns and rows broadcast, not a full grid of each)
+    uu = np.arange(px0, px1)[None, :]
+    vv = np.arange(py0, py1)[:, None]
     in_band = np.abs(band_line[0] * uu + band_line[1] * vv + band_line[2]) <= half_band
     stats_region = in_band
     if stats_bbox is not None:
         sx0, sy0, sx1, sy1 = stats_bbox
-        stats_region = in_band & (uu >= sx0) & (uu < sx1) & (vv >= sy0) & (vv < sy1)
+        stats_region = in_band & ((uu >= sx0) & (uu < sx1)) & ((vv >= sy0) & (vv < sy1))
     vals = blackhat[stats_region] if stats_region.any() else blackhat[in_band]
     if vals.size == 0:
         return empty
@@ -309,34 +310,41 @@ def find_holes(gray: np.ndarray, bbox: tuple[int, int, int, int], band_line: np.
     binary = ((blackhat > thr) & in_band).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
     expected_area = math.pi * (hole_px / 2) ** 2
+    # the size and surround tests of every blob at once; the shape test (a contour each) on the rest
+    area_all = stats[:, cv2.CC_STAT_AREA]
+    cand = np.flatnonzero((area_all >= max(_MIN_HOLE_AREA_PX, _HOLE_AREA_RANGE[0] * expected_area))
+                          & (area_all <= _HOLE_AREA_RANGE[1] * expected_area + 2))
+    cand = cand[cand >= 1]
+    if cand.size:
+        inside_all = np.bincount(labels.ravel(), weights=roi.ravel().astype(np.float64), minlength=n)[cand] / area_all[cand]
+        cand_size = np.maximum(stats[cand, cv2.CC_STAT_WIDTH], stats[cand, cv2.CC_STAT_HEIGHT])
+        cand_cu = stats[cand, cv2.CC_STAT_LEFT] + 0.5 * stats[cand, cv2.CC_STAT_WIDTH]
+        cand_cv = stats[cand, cv2.CC_STAT_TOP] + 0.5 * stats[cand, cv2.CC_STAT_HEIGHT]
+        cand = cand[_surrounded_many(roi, inside_all, cand_size, cand_cu, cand_cv, max(hole_px, 2.0))]
     centres, areas = [], []
-    for i in range(1, n):
+    for i in cand:
         area = int(stats[i, cv2.CC_STAT_AREA])
-        if not (max(_MIN_HOLE_AREA_PX, _HOLE_AREA_RANGE[0] * expected_area) <= area <= _HOLE_AREA_RANGE[1] * expected_area + 2):
-            continue
-        # work in the blob's box, one pixel wider (grown) and a ring radius wider (surround test)
+        # work in the blob's box, one pixel wider (grown)
         bx, by = int(stats[i, cv2.CC_STAT_LEFT]), int(stats[i, cv2.CC_STAT_TOP])
         bw, bh = int(stats[i, cv2.CC_STAT_WIDTH]), int(stats[i, cv2.CC_STAT_HEIGHT])
         x0b, y0b = max(0, bx - 1), max(0, by - 1)
         x1b, y1b = min(roi.shape[1], bx + bw + 1), min(roi.shape[0], by + bh + 1)
         comp = (labels[y0b:y1b, x0b:x1b] == i).astype(np.uint8)
-        contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        # the contour runs through the boundary pixels' centres: add the half-pixel ring (pi) back
-        perimeter = cv2.arcLength(contours[0], True) + math.pi
-        circularity = 4 * math.pi * area / perimeter**2
-        if circularity < _MIN_CIRCULARITY and area >= _MIN_AREA_FOR_SHAPE:
-            continue
-        cu, cv_ = bx + 0.5 * bw, by + 0.5 * bh
-        inside = float(roi[y0b:y1b, x0b:x1b][comp.astype(bool)].astype(np.float64).mean())
-        if not _surrounded(roi, inside, max(bw, bh), cu, cv_, max(hole_px, 2.0)):
-            continue
+        if area >= _MIN_AREA_FOR_SHAPE:  # below that circularity says nothing
+            contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            # the contour runs through the boundary pixels' centres: add the half-pixel ring (pi) back
+            perimeter = cv2.arcLength(contours[0], True) + math.pi
+            if 4 * math.pi * area / perimeter**2 < _MIN_CIRCULARITY:
+                continue
         # sub-pixel centre: black-hat weighted centroid over the blob grown by one pixel
         grown = cv2.dilate(comp, np.ones((3, 3), np.uint8)).astype(bool)
         wgt = np.clip(blackhat[y0b:y1b, x0b:x1b] - 0.5 * thr, 0, None) * grown
         s = wgt.sum()
         if s <= 0:
             continue
-        centres.append([(wgt * uu[y0b:y1b, x0b:x1b]).sum() / s, (wgt * vv[y0b:y1b, x0b:x1b]).sum() / s])
+        gu = np.broadcast_to(uu[:, x0b:x1b], wgt.shape)
+        gv = np.broadcast_to(vv[y0b:y1b, :], wgt.shape)
+        centres.append([(wgt * gu).sum() / s, (wgt * gv).sum() / s])
         areas.append(area)
     if not centres:
         return empty
@@ -348,21 +356,28 @@ def find_holes(gray: np.ndarray, bbox: tuple[int, int, int, int], band_line: np.
     return centres[order], areas[order]
 
 
-def _surrounded(roi: np.ndarray, inside: float, size: int, cu: float, cv_: float, hole_px: float) -> bool:
-    """A hole is darker than its surroundings in every direction (a dark strip or edge is not).
+_RING_ANGLES = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+_RING_COS, _RING_SIN = np.cos(_RING_ANGLES), np.sin(_RING_ANGLES)
 
-    Samples 12 points on a ring around the blob's box centre (``cu``, ``cv_``, ROI pixels), of radius
+
+def _surrounded_many(roi: np.ndarray, inside: np.ndarray, size: np.ndarray, cu: np.ndarray, cv_: np.ndarray,
+                     hole_px: float) -> np.ndarray:
+    """A hole is darker than its surroundings in every direction (a dark strip or edge is not), for K
+    blobs at once: (K,) bool.
+
+    Samples 12 points on a ring around each blob's box centre (``cu``, ``cv_``, ROI pixels), of radius
     ``max(hole_px, size / 2 + 2)`` (``size`` the box's larger side); the darkest of them must still be
     brighter than the blob's mean ``inside`` by half the median contrast.
     """
     h, w = roi.shape
-    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
-    rad = max(hole_px, 0.5 * float(size - 1) + 2.0)
-    us = np.clip(np.round(cu - 0.5 + rad * np.cos(ang)).astype(int), 0, w - 1)
-    vs = np.clip(np.round(cv_ - 0.5 + rad * np.sin(ang)).astype(int), 0, h - 1)
-    ring = roi[vs, us].astype(np.float64)
-    contrast = float(np.median(ring)) - inside
-    return contrast > 0 and float(ring.min()) - inside > 0.5 * contrast
+    rad = np.maximum(hole_px, 0.5 * (np.asarray(size, np.float64) - 1) + 2.0)[:, None]
+    us = np.round(np.asarray(cu, np.float64)[:, None] - 0.5 + rad * _RING_COS).astype(int)
+    vs = np.round(np.asarray(cv_, np.float64)[:, None] - 0.5 + rad * _RING_SIN).astype(int)
+    np.clip(us, 0, w - 1, out=us)
+    np.clip(vs, 0, h - 1, out=vs)
+    ring = np.sort(roi[vs, us], axis=1).astype(np.float64)  # 12 values: the median is the middle two's mean
+    contrast = 0.5 * (ring[:, 5] + ring[:, 6]) - inside
+    return (contrast > 0) & (ring[:, 0] - inside > 0.5 * contrast)
 
 
 def _collinear(pts: np.ndarray, areas: np.ndarray, tol: float, direction: np.ndarray

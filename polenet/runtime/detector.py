@@ -8,9 +8,11 @@ learned MLP scores the segments; the classical geometry (:mod:`polenet.runtime.p
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -80,6 +82,47 @@ def _unflip(out: dict) -> dict:
     return back
 
 
+class Reach(NamedTuple):
+    """How far the graph's maps see, and the column grids a window of the image must keep
+    (:func:`receptive_radius`)."""
+
+    reach: int           #: working-size pixels a pixel of the segment mask and pole probability sees
+    align: int           #: a window starts on a multiple of this (the poolings' cells)
+    width_multiple: int  #: windows only of images whose width is a multiple of this (a stride-s PixelNet
+    #: upsamples its ceil(W / s) cells bilinearly to W: the same sampling for every width divisible by s only)
+
+
+def receptive_radius(perception_config) -> Reach | None:
+    """How far (working-size pixels) a pixel of the graph's segment mask and pole probability sees, and
+    the grids its poolings put on the columns. The colour stage is per pixel, the edges reach 1 +
+    ``steps`` pixels, the line votes half their length (and a pooling cell), the dilated PixelNet the
+    sum of its dilations and its stem, times its stride. ``None`` where it is not known (no or
+    unreadable config, a PixelNet of another ``arch``). Checked against the whole image:
+    ``tests/runtime/test_right_window.py``."""
+    import json
+
+    try:
+        cfg = json.loads(perception_config) if isinstance(perception_config, str) else perception_config
+        if not isinstance(cfg, dict):
+            return None
+        edges = 1 + int((cfg.get("edges") or {}).get("steps", 8))
+        lines = cfg.get("lines") or {}
+        line_stride = int(lines.get("stride", 2))
+        reach = edges + int(lines.get("length", 31)) // 2 + line_stride
+        align, multiple = line_stride, 1
+        net = cfg.get("pixelnet")
+        if net:
+            if net.get("arch", "dilated") != "dilated":
+                return None
+            stride = int(net.get("stride", 2))
+            reach = max(reach, (sum(int(d) for d in net.get("dilations", (1, 2, 4, 8, 16))) + 2) * stride + edges)
+            align *= stride
+            multiple = stride
+        return Reach(int(reach) + 2, max(1, int(align)), max(1, int(multiple)))
+    except (ValueError, TypeError, AttributeError):
+        return None
+
+
 def _stored(model: OnnxModel, key: str, parse):
     """A runtime part the model's metadata ``key`` stores, read by ``parse``; ``None`` where there is none.
     Unreadable metadata is an ``InputError`` naming the file."""
@@ -131,12 +174,18 @@ class Detector:
             takes the model's metadata ``ranker`` where it has one; ``None`` turns it off. With it, the
             segments are the ranked proposals and their scores the ranker's, and the decision threshold
             (unless given) is the ranker's; the collinear merge still decides by the model's own.
+        right_window: in a stereo pair, run the network on the right image only over the columns where a
+            partner of a left candidate can lie (:func:`polenet.runtime.pole.partner_window`, widened by
+            the network's reach, :func:`receptive_radius`), and not at all when the left image has no
+            candidate; the left image goes first. Inside the window the network's output is the
+            whole image's. Off where the model's reach is not known (a PixelNet other than the dilated
+            one) or with a ranker.
     """
 
     def __init__(self, model: OnnxModel, rig: StereoRig | None = None, spec: PoleSpec | None = None,
                  threshold: float | None = None, sigma_px: float = 0.25, verify_threshold: float | None = None,
                  merge: bool = True, partner_threshold: float | None = None, fusion="model", exposure="model",
-                 ranker="model"):
+                 ranker="model", right_window: bool = True):
         self.model = model
         self.merge = bool(merge)
         self.rig = rig
@@ -196,20 +245,25 @@ class Detector:
             raise InputError(model.path, f"work_side metadata must be a side in pixels (16-8192), got {ws!r}")
         self.work_side = int(ws) if ws is not None else None
         self.sigma_px = float(sigma_px)
+        #: the network's reach and column grid (working-size pixels, :func:`receptive_radius`) where the
+        #: right image is windowed, else ``None``
+        self.window_reach = receptive_radius(meta.get("perception_config")) if right_window else None
+        if self.ranker is not None:
+            self.window_reach = None
 
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, rig: StereoRig | None = None,
              spec: PoleSpec | str | os.PathLike | None = None, threshold: float | None = None,
              threads: int = 2, verify_threshold: float | None = None, merge: bool = True,
              partner_threshold: float | None = None, fusion="model", exposure="model",
-             ranker="model") -> "Detector":
+             ranker="model", right_window: bool = True) -> "Detector":
         """Load an exported ONNX model (a file, or a shipped name: ``stereo``, ``photos``, ``hand-tuned``;
         ``None``: ``stereo``)."""
         if spec is not None and not isinstance(spec, PoleSpec):
             spec = load_spec(spec)
         return cls(OnnxModel.load(model, threads=threads), rig=rig, spec=spec, threshold=threshold,
                    verify_threshold=verify_threshold, merge=merge, partner_threshold=partner_threshold,
-                   fusion=fusion, exposure=exposure, ranker=ranker)
+                   fusion=fusion, exposure=exposure, ranker=ranker, right_window=right_window)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -221,13 +275,19 @@ class Detector:
         return self.model.metadata
 
     # ------------------------------------------------------------------ detection
-    def perceive(self, images: list[np.ndarray], wl: float, side: int | None = None) -> tuple[list[dict], float]:
+    def perceive(self, images: list[np.ndarray], wl: float, side: int | None = None,
+                 window: tuple[int, int] | None = None, gain: float | None = None) -> tuple[list[dict], float]:
         """The perception of images of one size (one batch through the model) at the model's working size,
         each image's segments merged (:func:`~polenet.runtime.merge.merge_collinear`): per image the dict
         of :func:`~polenet.runtime.features.run_perception` (with the working-size ``image``), and the
-        scale of the working size. ``side``: this longest side instead of the model's working size."""
+        scale of the working size. ``side``: this longest side instead of the model's working size.
+        ``window``: the network runs on these columns ``[x0, x1)`` of the image only (full-size pixels,
+        widened by :attr:`window_reach` at the working size; the whole image where a window cannot keep
+        the graph's grids), its maps and segments placed back in the whole image's frame. ``gain``: the
+        exposure gain (default: the first image's)."""
         h, w = images[0].shape[:2]
-        gain = self.exposure.gain(images[0], wl) if self.exposure is not None else 1.0  # the left image's
+        if gain is None:
+            gain = self.exposure.gain(images[0], wl) if self.exposure is not None else 1.0  # the left image's
         scale = 1.0
         if side is not None:
             scale = side / max(h, w)
@@ -239,7 +299,20 @@ class Detector:
             size = (max(8, round(w * scale)), max(8, round(h * scale)))
             interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
             images = [cv2.resize(im, size, interpolation=interp) for im in images]
-        outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",), gain=gain)
+        cx0, cx1 = 0, images[0].shape[1]
+        if (window is not None and self.window_reach is not None
+                and images[0].shape[1] % self.window_reach.width_multiple == 0):
+            ww = images[0].shape[1]
+            reach, align, _ = self.window_reach
+            cx0 = max(0, int(math.floor(window[0] * scale)) - reach) // align * align
+            cx1 = max(int(math.ceil(window[1] * scale)) + reach, cx0 + 16)
+            # a whole number of pooling cells (a stride-2 PixelNet's upsampling then maps cells to the
+            # same pixels as on the whole image), or on to the image's end
+            cx1 = cx0 + -(-(cx1 - cx0) // align) * align
+            if cx1 > ww - align:
+                cx1 = ww
+        outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",), gain=gain,
+                              columns=None if (cx0, cx1) == (0, images[0].shape[1]) else (cx0, cx1))
         for o, im in zip(outs, images):
             o["image"] = im  # at the working size
         if self.merge:
@@ -269,10 +342,12 @@ class Detector:
         """The model's own classifier on segment features."""
         return score_segments(self.model, features)
 
-    def segments(self, images: list[np.ndarray], wl: float) -> list[_Segments]:
-        """Classified segments of images of one size (one batch through the model)."""
+    def segments(self, images: list[np.ndarray], wl: float, window: tuple[int, int] | None = None,
+                 gain: float | None = None) -> list[_Segments]:
+        """Classified segments of images of one size (one batch through the model); ``window`` and
+        ``gain`` as in :meth:`perceive`."""
         h, w = images[0].shape[:2]
-        outs, scale = self.perceive(images, wl)
+        outs, scale = self.perceive(images, wl, window=window, gain=gain)
         extra = self.extra_scales(images, wl, outs)
         result = []
         covered = self.ranker is not None and self.ranker.keep_covered
@@ -329,7 +404,8 @@ class Detector:
                 is not the images'.
         """
         from polenet.crossarm import measure_crossarm
-        from polenet.runtime.pole import describe_segment, inclination_deg, measure_pole, pair_segments
+        from polenet.runtime.pole import (describe_segment, inclination_deg, measure_pole, pair_segments,
+                                          partner_window)
 
         t0 = time.perf_counter()
         left = as_bgr(left, left_path)
@@ -345,12 +421,6 @@ class Detector:
             rig.check_image(left, left_path)
         h, w = left.shape[:2]
         wl = max(white_level(left), white_level(right)) if right is not None else white_level(left)
-        images = [left] if right is None else [left, right]
-        segs = self.segments(images, wl)
-        t1 = time.perf_counter()
-        seg_l = segs[0]
-        seg_r = segs[1] if right is not None else None
-
         stereo = rig is not None and right is not None
         fusion = self.fusion if stereo else None
         # in a stereo pair, segments down to verify_threshold (or the fusion's floor) are candidates
@@ -361,7 +431,23 @@ class Detector:
             idx = [i for i in range(len(seg.scores)) if seg.scores[i] >= t]
             return sorted(idx, key=lambda i: -seg.scores[i])
 
-        left_idx = poles_of(seg_l, low)
+        if stereo and self.window_reach is not None:
+            # the left image first; the right one only where the left candidates' partners can be
+            gain = self.exposure.gain(left, wl) if self.exposure is not None else 1.0
+            seg_l = self.segments([left], wl, gain=gain)[0]
+            left_idx = poles_of(seg_l, low)
+            if left_idx:
+                window = partner_window([seg_l.segment_bbox(i) for i in left_idx], rig)
+                seg_r = self.segments([right], wl, window=window, gain=gain)[0]
+            else:
+                seg_r = _Segments(np.zeros((h, w), np.int32), np.zeros((0, 5), np.int64), np.zeros(0, np.float32))
+        else:
+            images = [left] if right is None else [left, right]
+            segs = self.segments(images, wl)
+            seg_l = segs[0]
+            seg_r = segs[1] if right is not None else None
+            left_idx = poles_of(seg_l, low)
+        t1 = time.perf_counter()
         right_idx = poles_of(seg_r, self.partner_threshold) if seg_r is not None else []
         left_desc = [describe_segment(seg_l.mask(i)) for i in left_idx]
         right_desc = [describe_segment(seg_r.mask(j)) for j in right_idx] if seg_r is not None else []

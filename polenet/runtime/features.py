@@ -161,7 +161,8 @@ FORMAT_MAPS = {"1": MAP_OUTPUTS, "2": ("segment_mask",)}
 
 
 def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_k: int = 16,
-                   min_area: int = 50, maps: tuple[str, ...] | None = None, gain: float = 1.0) -> list[dict]:
+                   min_area: int = 50, maps: tuple[str, ...] | None = None, gain: float = 1.0,
+                   columns: tuple[int, int] | None = None) -> list[dict]:
     """Run an exported polenet model on images of one size (e.g. a stereo pair, as one batch).
 
     Args:
@@ -176,6 +177,10 @@ def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_
             file outputs (all five of :data:`MAP_OUTPUTS` in a format-1 file, ``segment_mask`` alone in
             a format-2 one). The detector asks for ``("segment_mask",)``. Asking a format-1 file for
             fewer maps saves no time: onnxruntime runs every node of the graph whatever is asked for.
+        columns: ``(x0, x1)``: the graph runs on these columns of the images only; its maps are zero
+            outside them, and the segments and their features are those of the whole images' frame
+            (a feature depends on the image's size). The caller widens the columns by the graph's reach
+            (``polenet.runtime.detector.receptive_radius``) for the maps inside to be the whole image's.
 
     Returns:
         per image a dict: the requested ``(H, W)`` uint8 maps, ``labels`` ``(H, W)`` int32, ``stats``
@@ -223,8 +228,23 @@ def run_perception(model, images_bgr: list[np.ndarray], white_level: float, top_
         np.multiply(batch, np.float32(gain), out=batch)
         np.minimum(batch, np.float32(white_level), out=batch)
     wl = np.array([white_level], np.float32)
+    full_w = batch.shape[2]
+    if columns is not None:
+        x0, x1 = max(0, int(columns[0])), min(full_w, int(columns[1]))
+        if x1 <= x0:
+            raise ValueError(f"columns {columns} hold no column of a {full_w} px wide image")
+        if CONTEXT_OUTPUT in names:
+            raise ValueError(f"a graph with a {CONTEXT_OUTPUT} output runs on whole images only")
+        batch = np.ascontiguousarray(batch[:, :, x0:x1])
     outs = session.run(list(names), {"image": batch, "white_level": wl,
                                      "features": np.zeros((0, n_features), np.float32)})
+    if columns is not None and (x0, x1) != (0, full_w):
+        padded = []
+        for m in outs:  # every output is a (B, ..., H, w) map of the crop
+            full = np.zeros(m.shape[:-1] + (full_w,), m.dtype)
+            full[..., x0:x1] = m
+            padded.append(full)
+        outs = padded
     results, all_feats = [], []
     for b in range(len(images_bgr)):
         item = {n: m[b] for n, m in zip(names, outs)}

@@ -44,6 +44,8 @@ __all__ = [
     "PoleMeasurement",
     "describe_segment",
     "pair_segments",
+    "partner_window",
+    "PAIR_DEPTH_RANGE_M",
     "measure_pole",
     "refine_edges",
     "snap_edges",
@@ -175,6 +177,22 @@ def _row_runs(mask: np.ndarray, max_gap: float = 0.0) -> tuple[np.ndarray, np.nd
     return sr[pick], sc[pick], ec[pick]
 
 
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1D float array, the same value, without its wrapper's overhead (small arrays)."""
+    n = x.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, [k - 1, k])
+    return float((part[k - 1] + part[k]) / 2.0)
+
+
+def _median3(x: np.ndarray) -> np.ndarray:
+    """The median of each row of an (N, 3) array: ``np.median(x, 1)``'s values, without a sort."""
+    a, b, c = x[:, 0], x[:, 1], x[:, 2]
+    return np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
+
+
 def _fit_line_tls(points: np.ndarray, floor: float, iterations: int = 4
                   ) -> tuple[np.ndarray, np.ndarray, float] | None:
     """Robust total-least-squares line through (M, 2) points: (line (3,), inlier mask (M,), rms).
@@ -183,16 +201,22 @@ def _fit_line_tls(points: np.ndarray, floor: float, iterations: int = 4
     """
     keep = np.ones(len(points), bool)
     line = None
+    x, y = points[:, 0], points[:, 1]
     for _ in range(iterations):
-        if keep.sum() < 2:
+        if np.count_nonzero(keep) < 2:
             return None
-        p = points[keep]
-        mean = p.mean(0)
-        _, _, vt = np.linalg.svd(p - mean, full_matrices=False)
-        n = vt[-1]
-        line = np.array([n[0], n[1], -n @ mean])
-        r = np.abs(points @ line[:2] + line[2])
-        mad = np.median(r[keep])
+        px, py = x[keep], y[keep]
+        mx, my = px.mean(), py.mean()
+        dx, dy = px - mx, py - my
+        # the line's normal: the scatter matrix's eigenvector of the smaller eigenvalue, in closed form
+        # (the larger one's direction is at 0.5 atan2(2 sxy, sxx - syy)); several times faster than an
+        # SVD of the centred points, the same line to 1e-12 and the same inliers (the normal's sign may
+        # differ from the SVD's; nothing downstream depends on it)
+        theta = 0.5 * math.atan2(2.0 * float(dx @ dy), float(dx @ dx) - float(dy @ dy))
+        n0, n1 = -math.sin(theta), math.cos(theta)
+        line = np.array([n0, n1, -(n0 * mx + n1 * my)])
+        r = np.abs(x * n0 + y * n1 + line[2])
+        mad = _median(r[keep])
         new_keep = r <= max(3.0 * 1.4826 * mad, floor)
         if np.array_equal(new_keep, keep):
             break
@@ -360,8 +384,8 @@ def refine_edges(seg: PoleSegment2D, image: np.ndarray, min_contrast: float = 0.
         ok = (np.minimum(ins.min(1), out.min(1)) >= 0) & (np.maximum(ins.max(1), out.max(1)) < w)
         ok &= (win.min(1) >= 0) & (win.max(1) < w)
         vv = v[ok]
-        lin = np.median(gray(vv[:, None], ins[ok]), 1)
-        lout = np.median(gray(vv[:, None], out[ok]), 1)
+        lin = _median3(gray(vv[:, None], ins[ok]))
+        lout = _median3(gray(vv[:, None], out[ok]))
         contrast = lin - lout
         good = np.abs(contrast) >= min_contrast
         cov = np.clip((gray(vv[:, None], win[ok]) - lout[:, None]) / np.where(good, contrast, 1.0)[:, None], 0, 1)
@@ -389,15 +413,17 @@ def _colour_step(image: np.ndarray) -> callable:
     scale = np.float32(1.0 / white_level(bgr))
     w = bgr.shape[1]
 
-    flat = bgr.reshape(-1, 3)  # one flat gather per side is several times faster than 2D fancy indexing
+    flat = bgr.reshape(-1)  # one 1D gather per side and channel: several times faster than 2D fancy indexing
 
     def step(v: np.ndarray, c: np.ndarray) -> np.ndarray:
         ok = (c - 2 >= 0) & (c + 1 < w)
-        out = np.full(c.shape, np.nan, np.float32)
-        at = np.broadcast_to(v, c.shape)[ok] * w + c[ok]
-        a = flat[at + 1].astype(np.int32)
-        b = flat[at - 2].astype(np.int32)
-        out[ok] = np.abs(a - b).max(-1) * scale  # integer steps, scaled: the same float32 values
+        at = 3 * (v * w + np.clip(c, 2, w - 2))  # (off the image: clipped, then NaN)
+        big = None
+        for ch in range(3):
+            d = np.abs(flat[at + (3 + ch)].astype(np.int32) - flat[at + (ch - 6)])
+            big = d if big is None else np.maximum(big, d, out=big)
+        out = (big * scale).astype(np.float32)  # integer steps, scaled: the same float32 values
+        out[~ok] = np.nan
         return out
 
     return step
@@ -566,7 +592,9 @@ def _normalised_line(edge: EdgeLine, K: np.ndarray, D: np.ndarray) -> tuple[np.n
 
 
 def _line_through(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    line = np.cross([p[0], p[1], 1.0], [q[0], q[1], 1.0])
+    # the cross product of (p, 1) and (q, 1), written out (np.cross's own arithmetic, without its overhead)
+    p0, p1, q0, q1 = float(p[0]), float(p[1]), float(q[0]), float(q[1])
+    line = np.array([p1 - q1, q0 - p0, p0 * q1 - p1 * q0])
     return line / math.hypot(line[0], line[1])
 
 
@@ -652,8 +680,44 @@ def _solve_planes_many(lines: np.ndarray, c_left: np.ndarray, c_right: np.ndarra
 
 
 # ---------------------------------------------------------------------------------------- pairing
+#: the depths (z, metres) a left segment's partner is looked for at (:func:`pair_segments`, :func:`partner_window`)
+PAIR_DEPTH_RANGE_M = (0.5, 60.0)
+
+
+def partner_window(boxes: Sequence[Sequence[float]], rig: StereoRig, margin_px: float = 0.0,
+                   depth_range_m: tuple[float, float] = PAIR_DEPTH_RANGE_M) -> tuple[int, int] | None:
+    """The right image's columns ``[x0, x1)`` where the partners of left segments can lie.
+
+    Each left box ``(x0, y0, x1, y1)`` (pixels, exclusive ends) is seen at every depth of
+    ``depth_range_m``: its four corners' rays, at the near and the far depth, are projected into the right
+    image (the rig's full model, distortion included), and the columns they span, widened by
+    ``margin_px`` either side and cut to the image, are the window. A right segment whose centroid's
+    epipolar segment :func:`pair_segments` would accept lies in it (its pixels are those of a pole in
+    that depth range). ``None``: no window narrower than the image (a rig that maps a corner behind the
+    right camera, or boxes and depths that cover every column).
+    """
+    w = rig.image_size[0]
+    if not len(boxes):
+        return None
+    corners = np.array([[b[0], b[1]] for b in boxes] + [[b[2], b[1]] for b in boxes]
+                       + [[b[0], b[3]] for b in boxes] + [[b[2], b[3]] for b in boxes], np.float64)
+    rays = np.c_[_undistort(corners, rig.K1, rig.D1), np.ones(len(corners))]
+    pts = np.concatenate([rays * depth_range_m[0], rays * depth_range_m[1]])
+    if np.any((pts @ rig.R.T + rig.T.reshape(1, 3))[:, 2] <= 0):
+        return None
+    proj, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), cv2.Rodrigues(rig.R)[0], rig.T, rig.K2, rig.D2)
+    u = proj.reshape(-1, 2)[:, 0]
+    if not np.all(np.isfinite(u)):
+        return None
+    x0 = max(0, int(math.floor(float(u.min()) - margin_px)))
+    x1 = min(w, int(math.ceil(float(u.max()) + margin_px)) + 1)
+    if x0 <= 0 and x1 >= w:
+        return None
+    return (x0, max(x1, x0 + 1))
+
+
 def pair_segments(left_segments: Sequence[PoleSegment2D], right_segments: Sequence[PoleSegment2D],
-                  rig: StereoRig, depth_range_m: tuple[float, float] = (0.5, 60.0),
+                  rig: StereoRig, depth_range_m: tuple[float, float] = PAIR_DEPTH_RANGE_M,
                   max_angle_diff_deg: float = 15.0, max_width_ratio: float = 1.6) -> list[int | None]:
     """For each left segment, the index of the right segment showing the same pole, or ``None``.
 
