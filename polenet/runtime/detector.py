@@ -449,8 +449,10 @@ class Detector:
             left_idx = poles_of(seg_l, low)
         t1 = time.perf_counter()
         right_idx = poles_of(seg_r, self.partner_threshold) if seg_r is not None else []
-        left_desc = [describe_segment(seg_l.mask(i)) for i in left_idx]
-        right_desc = [describe_segment(seg_r.mask(j)) for j in right_idx] if seg_r is not None else []
+        left_masks = {i: seg_l.mask(i) for i in left_idx}  # (each a whole-image comparison: made once)
+        right_masks = {j: seg_r.mask(j) for j in right_idx} if seg_r is not None else {}
+        left_desc = [describe_segment(left_masks[i]) for i in left_idx]
+        right_desc = [describe_segment(right_masks[j]) for j in right_idx]
         pairing = (pair_segments(left_desc, right_desc, rig) if rig is not None and right_desc
                    else [None] * len(left_desc))
 
@@ -497,8 +499,8 @@ class Detector:
                 left=View2D(bbox=seg_l.bbox(i), centroid=ld.centroid.tolist(), axis_angle_deg=ld.axis_angle_deg),
                 right=None if rd is None else View2D(bbox=seg_r.bbox(right_idx[j]), centroid=rd.centroid.tolist(),
                                                      axis_angle_deg=rd.axis_angle_deg),
-                mask=seg_l.mask(i),
-                right_mask=None if rd is None else seg_r.mask(right_idx[j]),
+                mask=left_masks[i],
+                right_mask=None if rd is None else right_masks[right_idx[j]],
             )
             if seg_l.boxes is not None:  # the bbox is the ranker's box of the pole: the mask's own beside it
                 det.extra["segment_bbox"] = seg_l.segment_bbox(i)
