@@ -177,9 +177,10 @@ class Detector:
         right_window: in a stereo pair, run the network on the right image only over the columns where a
             partner of a left candidate can lie (:func:`polenet.runtime.pole.partner_window`, widened by
             the network's reach, :func:`receptive_radius`), and not at all when the left image has no
-            candidate; the left image goes first. Inside the window the network's output is the
-            whole image's. Off where the model's reach is not known (a PixelNet other than the dilated
-            one) or with a ranker.
+            candidate; the left image goes first. Inside the window, beyond the graph's reach from its
+            edges, the network's output is the whole image's; a segment that may be a partner and
+            reaches into the edges sends the right image whole (docs/perception.md, session 30). Off
+            where the model's reach is not known (a PixelNet other than the dilated one) or with a ranker.
     """
 
     def __init__(self, model: OnnxModel, rig: StereoRig | None = None, spec: PoleSpec | None = None,
@@ -311,8 +312,14 @@ class Detector:
             cx1 = cx0 + -(-(cx1 - cx0) // align) * align
             if cx1 > ww - align:
                 cx1 = ww
+        columns = None if (cx0, cx1) == (0, images[0].shape[1]) else (cx0, cx1)
         outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",), gain=gain,
-                              columns=None if (cx0, cx1) == (0, images[0].shape[1]) else (cx0, cx1))
+                              columns=columns)
+        if columns is not None and any(self._crosses_window_edge(o["labels"], o["stats"], columns, window, scale)
+                                       for o in outs):
+            # a segment that may be a partner reaches into the window's inexact edge: the whole image
+            outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",),
+                                  gain=gain)
         for o, im in zip(outs, images):
             o["image"] = im  # at the working size
         if self.merge:
@@ -321,6 +328,26 @@ class Detector:
                     o["labels"], o["stats"], o["scores"], self.segment_threshold, self.score_features,
                     o.get("pole_prob"))
         return outs, scale
+
+    def _crosses_window_edge(self, labels: np.ndarray, stats: np.ndarray, columns: tuple[int, int],
+                             window: tuple[int, int], scale: float) -> bool:
+        """Whether a segment of a windowed run (working size) both reaches into the columns within the
+        graph's reach of the window's inner edges, where the maps are not the whole image's, and overlaps
+        the partner ``window`` (full-size columns): it may be a partner, cut or changed by the window."""
+        x0, x1 = columns
+        reach = self.window_reach.reach
+        band = []
+        if x0 > 0:
+            band.append(labels[:, x0:x0 + reach])
+        if x1 < labels.shape[1]:
+            band.append(labels[:, x1 - reach:x1])
+        ids = np.unique(np.concatenate([b.ravel() for b in band])) if band else np.zeros(0, labels.dtype)
+        ids = ids[ids > 0]
+        if not ids.size:
+            return False
+        st = np.asarray(stats)[ids - 1]
+        lo, hi = window[0] * scale, window[1] * scale
+        return bool(np.any((st[:, 0] < hi) & (st[:, 0] + st[:, 2] > lo)))
 
     def extra_scales(self, images: list[np.ndarray], wl: float, outs: list[dict], ranker: Ranker | None = None
                      ) -> list[list[dict]]:

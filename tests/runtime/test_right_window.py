@@ -133,3 +133,20 @@ def test_run_perception_refuses_an_empty_column_window():
     model = OnnxModel.load("hand-tuned")
     with pytest.raises(ValueError, match="hold no column"):
         run_perception(model, [np.zeros((40, 60, 3), np.uint8)], 255.0, columns=(50, 50))
+
+
+def test_a_segment_in_the_windows_inexact_edge_that_may_be_a_partner_sends_the_image_whole():
+    det = Detector.load("stereo-fast")
+    reach = det.window_reach.reach
+    labels = np.zeros((50, 400), np.int32)
+    columns, window = (100, 300), (300, 500)  # working columns 100..300 at scale 0.5: the window 150..250
+    labels[5:40, 110:120] = 1                 # in the left edge band (100..100+reach), inside the window's columns?
+    stats = np.array([[110, 5, 10, 35, 350]])
+    assert not det._crosses_window_edge(labels, stats, columns, window, 0.5)   # 110..120 < 150: no partner
+    labels[5:40, 110:160] = 1                 # the same segment reaching into the partner window
+    stats = np.array([[110, 5, 50, 35, 1750]])
+    assert det._crosses_window_edge(labels, stats, columns, window, 0.5)
+    labels[:] = 0
+    labels[5:40, 100 + reach:250] = 1         # inside the exact part only
+    stats = np.array([[100 + reach, 5, 150 - reach, 35, 35 * (150 - reach)]])
+    assert not det._crosses_window_edge(labels, stats, columns, window, 0.5)
