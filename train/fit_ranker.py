@@ -1066,8 +1066,9 @@ def join(args, src, scales: tuple[float, ...] = ()) -> int:
     parsed) and ``args.flip``: the members' test-time views, in place of their files' own."""
     import dataclasses
 
-    def settings(r):  # what members must share: members with and without context features join
-        return dataclasses.replace(r, features=feature_names(), context=0)
+    def settings(r):  # what members must share: members with and without context features join, and members
+        # fitted with other test-time views (the join's own --scales / --flip give every member its views)
+        return dataclasses.replace(r, features=feature_names(), context=0, scales=(), flip=False)
 
     nets, infos, probe, work_side, own = [], [], None, None, None
     for f in args.join:
@@ -1087,11 +1088,14 @@ def join(args, src, scales: tuple[float, ...] = ()) -> int:
         side = int(info.get("backbone_side") or 0)  # how patch_rankers_of rebuilds the members: one for all
         if infos and side != int(infos[0].get("backbone_side") or 0):
             raise InputError(f, f"its ranker's --backbone-side ({side}) differs from {args.join[0]}'s")
+        if probe is None:
+            first_views = (rk.scales, rk.flip)
         probe, work_side = rk, ws
         nets += got
         infos.append(info)
-    if scales or args.flip:  # test-time views of the members: the held-out fifth collected with them
-        probe = dataclasses.replace(probe, scales=scales or probe.scales, flip=args.flip or probe.flip)
+    # test-time views of the members (the held-out fifth collected with them): the join's own, else the first
+    # member's (members fitted with other views join: their networks score any view's proposals)
+    probe = dataclasses.replace(probe, scales=scales or first_views[0], flip=args.flip or first_views[1])
     # (a join fits nothing: the held-out fifth alone is collected, or taken from a cache of every image)
     items = cached_collect(args.model, src.sha256, args.data, probe, work_side, args.cache, tuple(args.fold_model),
                            held_only=True)

@@ -822,6 +822,11 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
     assert main(base + ["--join", str(files[1]), "--join", str(same)]) == 0 and out.exists()
     capsys.readouterr()
     out.unlink()
+    # a member with test-time views of its own joins one without (the join's own --scales / --flip decide)
+    assert main(base + ["--join", str(files[1]), "--join", str(views)]) == 0 and out.exists()
+    assert not Ranker.from_metadata(OnnxModel.load(str(out)).metadata["ranker"]).flip
+    capsys.readouterr()
+    out.unlink()
     cuts = tmp_path / "cuts.onnx"
     add_branch(Path(src.path), cuts, None, None, _ranker(patch_size=16, regress=True, prob_cuts=(0.3,)),
                {"source_sha256": src.sha256}, sub=patch_branch_proto(nets[0], r, 16))
