@@ -276,6 +276,11 @@ class Detector:
         return self.model.metadata
 
     # ------------------------------------------------------------------ detection
+    def gain(self, image: np.ndarray, wl: float) -> float:
+        """The exposure gain of the network's input for a pair whose left image is ``image`` (1 without
+        the normalisation)."""
+        return self.exposure.gain(image, wl) if self.exposure is not None else 1.0
+
     def perceive(self, images: list[np.ndarray], wl: float, side: int | None = None,
                  window: tuple[int, int] | None = None, gain: float | None = None) -> tuple[list[dict], float]:
         """The perception of images of one size (one batch through the model) at the model's working size,
@@ -288,7 +293,7 @@ class Detector:
         exposure gain (default: the first image's)."""
         h, w = images[0].shape[:2]
         if gain is None:
-            gain = self.exposure.gain(images[0], wl) if self.exposure is not None else 1.0  # the left image's
+            gain = self.gain(images[0], wl)  # the left image's
         scale = 1.0
         if side is not None:
             scale = side / max(h, w)
@@ -460,7 +465,7 @@ class Detector:
 
         if stereo and self.window_reach is not None:
             # the left image first; the right one only where the left candidates' partners can be
-            gain = self.exposure.gain(left, wl) if self.exposure is not None else 1.0
+            gain = self.gain(left, wl)
             seg_l = self.segments([left], wl, gain=gain)[0]
             left_idx = poles_of(seg_l, low)
             if left_idx:

@@ -684,14 +684,14 @@ def _solve_planes_many(lines: np.ndarray, c_left: np.ndarray, c_right: np.ndarra
 PAIR_DEPTH_RANGE_M = (0.5, 60.0)
 
 
-def partner_window(boxes: Sequence[Sequence[float]], rig: StereoRig, margin_px: float = 0.0,
+def partner_window(boxes: Sequence[Sequence[float]], rig: StereoRig,
                    depth_range_m: tuple[float, float] = PAIR_DEPTH_RANGE_M) -> tuple[int, int] | None:
     """The right image's columns ``[x0, x1)`` where the partners of left segments can lie.
 
     Each left box ``(x0, y0, x1, y1)`` (pixels, exclusive ends) is seen at every depth of
     ``depth_range_m``: its four corners' rays, at the near and the far depth, are projected into the right
-    image (the rig's full model, distortion included), and the columns they span, widened by
-    ``margin_px`` either side and cut to the image, are the window. A right segment whose centroid's
+    image (the rig's full model, distortion included), and the columns they span, cut to the image, are
+    the window (the detector widens it by the network's reach). A right segment whose centroid's
     epipolar segment :func:`pair_segments` would accept lies in it (its pixels are those of a pole in
     that depth range). ``None``: no window narrower than the image (a rig that maps a corner behind the
     right camera, or boxes and depths that cover every column).
@@ -709,8 +709,8 @@ def partner_window(boxes: Sequence[Sequence[float]], rig: StereoRig, margin_px: 
     u = proj.reshape(-1, 2)[:, 0]
     if not np.all(np.isfinite(u)):
         return None
-    x0 = max(0, int(math.floor(float(u.min()) - margin_px)))
-    x1 = min(w, int(math.ceil(float(u.max()) + margin_px)) + 1)
+    x0 = max(0, int(math.floor(float(u.min()))))
+    x1 = min(w, int(math.ceil(float(u.max()))) + 1)
     if x0 <= 0 and x1 >= w:
         return None
     return (x0, max(x1, x0 + 1))
