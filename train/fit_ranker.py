@@ -1077,7 +1077,8 @@ def join(args, src, scales: tuple[float, ...] = ()) -> int:
             own = own or network_digest(src.path)
             if network_digest(f) != own:
                 raise InputError(f, f"its ranker was fitted on another network than {args.model}'s")
-        rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5, soft_sigma=0.0, keep_covered=False)
+        # (a member's re-scoring was fitted on that file's reported scores: the join's are others, so it has none)
+        rk = dataclasses.replace(rk, nms_iou=0.5, threshold=0.5, soft_sigma=0.0, keep_covered=False, rescore=None)
         if probe is not None and (settings(rk), ws) != (settings(probe), work_side):
             raise InputError(f, f"its proposal or patch settings or working size differ from {args.join[0]}'s")
         if rk.context and rk.context != context_channels(src):

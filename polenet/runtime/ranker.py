@@ -24,6 +24,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from polenet.runtime.rescore import Rescorer
 from polenet.runtime.features import (CONTEXT_OUTPUT, FEATURE_NAMES, PIXEL_SCORE, keep_segments, label_top_k,
                                       resample_labels, segment_features)
 
@@ -78,6 +79,9 @@ class Ranker:
     #: the network also run on the mirrored image (left-right), at the working size and at each of
     #: ``scales``: those proposals mirrored back join the others as :func:`make_proposals`' ``extra``
     flip: bool = False
+    #: the reported boxes re-scored from the boxes around them after the suppression
+    #: (:class:`polenet.runtime.rescore.Rescorer`; ``threshold`` is then on the new scores), else ``None``
+    rescore: Rescorer | None = None
 
     def __post_init__(self):
         if not 0 <= self.context <= 1024:
@@ -110,7 +114,8 @@ class Ranker:
                    float(d["nms_iou"]), float(d["threshold"]), tuple(d["features"]), int(d.get("patch_size", 0)),
                    float(d.get("patch_context", 0.15)), bool(d.get("regress", False)),
                    tuple(float(f) for f in d.get("scales", ())), float(d.get("soft_sigma", 0.0)),
-                   bool(d.get("keep_covered", False)), int(d.get("context", 0)), bool(d.get("flip", False)))
+                   bool(d.get("keep_covered", False)), int(d.get("context", 0)), bool(d.get("flip", False)),
+                   Rescorer.from_metadata(d["rescore"]) if d.get("rescore") is not None else None)
 
     def to_json(self) -> str:
         d = {"cuts": list(self.cuts), "prob_cuts": list(self.prob_cuts), "nms_iou": self.nms_iou,
@@ -128,6 +133,8 @@ class Ranker:
             d["context"] = self.context
         if self.flip:  # (older files and runtimes: no key, no mirrored run)
             d["flip"] = True
+        if self.rescore is not None:  # (older files: no key, the suppression's scores reported)
+            d["rescore"] = self.rescore.to_dict()
         return json.dumps(d)
 
 
@@ -436,8 +443,23 @@ def rank(model, ranker: Ranker, labels: np.ndarray, stats: np.ndarray, scores: n
                            extra, context)
     s, boxes = score_proposals(model, ranker, props, pole_prob, image, white_level)
     _, labels, stats, scores, index, own = suppress(props, s, boxes, ranker, min_area)
+    if ranker.rescore is not None and len(index):
+        labels, stats, scores, index, own = _rescored(ranker.rescore, labels, stats, scores, index, own, boxes)
     return (labels, stats, scores, (boxes[index].astype(np.int64).reshape(-1, 4) if ranker.regress else None),
             own)
+
+
+def _rescored(rescore: Rescorer, labels: np.ndarray, stats: np.ndarray, scores: np.ndarray, index: np.ndarray,
+              own: dict, boxes: np.ndarray) -> tuple:
+    """:func:`paint`'s outputs with the scores of ``rescore`` (on the reported ``boxes[index]``), the labels
+    renumbered so that label 1 is again the best."""
+    h, w = labels.shape
+    new = rescore(scores, boxes[index], (w, h))
+    perm = np.argsort(-new, kind="stable")  # new position -> old label index
+    at = np.empty_like(perm)
+    at[perm] = np.arange(len(perm))          # old label index -> new position
+    lut = np.concatenate([[0], at + 1]).astype(labels.dtype)
+    return (lut[labels], stats[perm], new[perm], index[perm], {int(at[k]): v for k, v in own.items()})
 
 
 def score_proposals(model, ranker: Ranker, props: Proposals, pole_prob: np.ndarray, image: np.ndarray | None = None,

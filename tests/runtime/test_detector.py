@@ -358,6 +358,7 @@ def test_keep_covered_reports_every_survivor_and_the_rest_as_before(demo, tmp_pa
     left = cv2.imread(str(demo / "left.png"))
     r = json.loads(Detector.load("photos").ranker.to_json())
     r.pop("keep_covered", None)  # (the shipped file has it since session 27)
+    r.pop("rescore", None)  # (since session 31: it re-scores each box from all of them, tests/runtime/test_rescore.py)
     plain = Detector.load(_with_metadata("photos", tmp_path / "photos-plain.onnx", ranker=json.dumps(r)))
     r["keep_covered"] = True
     det = Detector.load(_with_metadata("photos", tmp_path / "photos-kc.onnx", ranker=json.dumps(r)))

@@ -1,6 +1,7 @@
 """The proposal ranker (polenet.runtime.ranker): proposals, suppression, painting, its graph branch and fit."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -789,6 +790,15 @@ def test_fitted_rankers_join_as_their_ensemble_and_mismatched_files_are_refused(
     kc = tmp_path / "kc.onnx"  # --keep-covered: one file, the flag stored
     assert main(base[:-1] + [str(kc), "--join", str(files[0]), "--keep-covered"]) == 0
     assert Ranker.from_metadata(OnnxModel.load(str(kc)).metadata["ranker"]).keep_covered
+    from polenet.export.metadata import rewrite_metadata  # a member with a re-scoring: the join has none
+    from polenet.runtime.rescore import FEATURES, Rescorer
+
+    f = len(FEATURES)
+    rs = Rescorer(FEATURES, np.zeros(f), np.ones(f), ((np.ones((f, 1)), np.zeros(1), np.ones(1), 0.0),))
+    rewrite_metadata(files[0], tmp_path / "rescored.onnx", {"ranker": dataclasses.replace(
+        Ranker.from_metadata(OnnxModel.load(str(files[0])).metadata["ranker"]), rescore=rs).to_json()})
+    assert main(base[:-1] + [str(kc), "--join", str(tmp_path / "rescored.onnx"), "--keep-covered"]) == 0
+    assert Ranker.from_metadata(OnnxModel.load(str(kc)).metadata["ranker"]).rescore is None
     views = tmp_path / "views.onnx"  # --flip / --scales: test-time views of one file, collected and chosen with them
     assert main(base[:-1] + [str(views), "--join", str(files[0]), "--flip", "--scales", "0.5"]) == 0
     vm = OnnxModel.load(str(views))
