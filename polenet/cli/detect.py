@@ -49,7 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="in stereo pairs, right-image segments scoring at least this are the candidate partners "
                    "that give a left pole its 3D (a right segment is never a pole on its own); default: 0.6 x the "
                    "decision threshold")
-    p.add_argument("--out-dir", help="write OUT_DIR/<pair folder name>.json instead of PAIR_DIR/detections.json")
+    p.add_argument("--out-dir", help="write OUT_DIR/<pair folder name>.json instead of PAIR_DIR/detections.json "
+                   "(with --left: OUT_DIR/<left image name>.json)")
     p.add_argument("--json", help="with --left: write the result here (default: stdout)")
     p.add_argument("--overlay", action="store_true",
                    help="also write an overlay PNG beside each JSON (pole green, not-pole red, unsure blue)")
@@ -90,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--right needs --left")
     if args.json and not args.left:
         raise UsageError("--json goes with --left; for pair folders use --out-dir")
+    if args.left and args.json and args.out_dir:
+        raise UsageError("with --left give --json or --out-dir, not both")
+    if args.left and args.overlay and not (args.json or args.out_dir):
+        raise UsageError("--overlay with --left needs --json or --out-dir (the overlay is written beside the JSON)")
     for flag, value in (("--threshold", args.threshold), ("--verify-threshold", args.verify_threshold),
                         ("--partner-threshold", args.partner_threshold)):
         if value is not None and not 0.0 < value < 1.0:
@@ -120,10 +125,13 @@ def run(args: argparse.Namespace) -> int:
             rig = StereoRig.load(calib) if calib else None
         result = detector.detect(left, right, rig=rig, keep_all=args.overlay, left_path=args.left, right_path=args.right)
         doc = json.dumps(result.to_json(), indent=2)
-        if args.json:
-            write_text_atomic(args.json, doc + "\n")
+        target = Path(args.json) if args.json else (
+            Path(args.out_dir) / (Path(args.left).stem + ".json") if args.out_dir else None)
+        if target is not None:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(target, doc + "\n")
             if args.overlay:
-                write_overlay(Path(args.json).with_suffix(".png"), left, result, threshold=detector.threshold)
+                write_overlay(target.with_suffix(".png"), left, result, threshold=detector.threshold)
         else:
             sys.stdout.write(doc + "\n")
         return 0

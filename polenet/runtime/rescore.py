@@ -128,7 +128,7 @@ class Rescorer:
         z = (x - self.mean) / self.std
         out = np.zeros(len(x))
         for w1, b1, w2, b2 in self.members:
-            out += 1.0 / (1.0 + np.exp(-(np.tanh(z @ w1 + b1) @ w2 + b2)))
+            out += 0.5 * (1.0 + np.tanh(0.5 * (np.tanh(z @ w1 + b1) @ w2 + b2)))  # (the sigmoid, no overflow)
         return out / len(self.members)
 
     @classmethod

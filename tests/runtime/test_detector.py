@@ -160,6 +160,15 @@ def test_cli_left_right_json(demo, tmp_path, capsys):
     rc = main(["detect", "--left", str(demo / "left.png")])
     doc = json.loads(capsys.readouterr().out)
     assert rc == 0 and "poles" in doc
+    # --left with --out-dir: OUT_DIR/<left image name>.json, the overlay beside it (it was ignored before)
+    rc = main(["detect", "--left", str(demo / "left.png"), "--out-dir", str(tmp_path / "o"), "--overlay"])
+    assert rc == 0 and json.loads((tmp_path / "o" / "left.json").read_text())["image_size"]
+    assert cv2.imread(str(tmp_path / "o" / "left.png")) is not None
+    capsys.readouterr()
+    for bad, says in ((["--overlay"], "needs --json or --out-dir"), (["--json", str(out), "--out-dir", "x"], "not both")):
+        assert main(["detect", "--left", str(demo / "left.png")] + bad) == 2
+        err = capsys.readouterr().err
+        assert says in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("case", ["size", "calib", "model", "spec"])
