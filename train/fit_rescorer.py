@@ -74,20 +74,26 @@ def report_rows(path: str, model_name: str | None, sha256: str) -> tuple[list[tu
                                "evaluate the file the re-scoring is fitted for")
     rows, n_gt = [], 0
     for im in images[name]:
-        if im.get("error"):
-            continue
-        gt = np.asarray(im["gt_boxes"], np.float64).reshape(-1, 4)
-        n_gt += len(gt)
-        scores = np.asarray(im["pred_scores"], np.float64)
-        if not scores.size:
-            continue
-        shape = cv2.imread(im["path"], cv2.IMREAD_UNCHANGED)
+        try:
+            if im.get("error"):
+                continue
+            gt = np.asarray(im["gt_boxes"], np.float64).reshape(-1, 4)
+            n_gt += len(gt)
+            scores = np.asarray(im["pred_scores"], np.float64).reshape(-1)
+            if not scores.size:
+                continue
+            boxes = np.asarray(im["pred_boxes"], np.float64).reshape(-1, 4)
+            tp = np.asarray(im["pred_is_tp"], np.float64).reshape(-1)
+            if not len(boxes) == len(tp) == scores.size:
+                raise ValueError("its scores, boxes and matches differ in number")
+            photo = im["path"]
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputError(path, f"an image record is not a polenet evaluate one ({exc})") from None
+        shape = cv2.imread(photo, cv2.IMREAD_UNCHANGED)
         if shape is None:
-            raise InputError(im["path"], "cannot be read (the report's photo: its size is needed)")
+            raise InputError(photo, "cannot be read (the report's photo: its size is needed)")
         h, w = shape.shape[:2]
-        boxes = np.asarray(im["pred_boxes"], np.float64).reshape(-1, 4)
-        rows.append((context_features(scores, boxes, (w, h)), np.asarray(im["pred_is_tp"], np.float64), scores,
-                     boxes, gt))
+        rows.append((context_features(scores, boxes, (w, h)), tp, scores, boxes, gt))
     if not rows:
         raise InputError(path, "has no reported boxes to fit on")
     return rows, n_gt

@@ -184,6 +184,12 @@ def test_fit_rescorer_learns_that_a_fragment_inside_a_pole_is_not_one(tmp_path, 
     assert main([str(src.path), "--report", str(tmp_path / "bad.json"), "--out", str(again)]) == 2
     err = capsys.readouterr().err
     assert "not a readable polenet evaluate report" in err and len(err.strip().splitlines()) == 1
+    doc = json.loads(report.read_text())
+    del doc["images"]["photos"][3]["pred_boxes"]
+    (tmp_path / "broken.json").write_text(json.dumps(doc))
+    assert main([str(src.path), "--report", str(tmp_path / "broken.json"), "--out", str(again)]) == 2
+    err = capsys.readouterr().err
+    assert "an image record is not a polenet evaluate one" in err and len(err.strip().splitlines()) == 1
     assert not again.exists()
 
 
