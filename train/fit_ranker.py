@@ -89,6 +89,12 @@ def photo_proposals(det, ranker: Ranker, item) -> tuple[dict, float, object, np.
     return o, wl, p, gt
 
 
+def photo_group(path, root) -> str:
+    """The photo group of ``path`` in the data set at ``root``: its relative path before ``.rf.`` (a
+    Roboflow copy stays with its photo), what :func:`is_held` splits by."""
+    return re.split(r"\.rf\.", _relative(path, root))[0]
+
+
 def is_held(group: str) -> bool:
     """Whether the photo group ``group`` is in the held-out fifth (:func:`_split`)."""
     return int(hashlib.md5(group.encode()).hexdigest(), 16) % 5 == 0
@@ -120,7 +126,7 @@ def collect(model: str, datasets: list[str], ranker: Ranker, work_side: int | No
     for path in datasets:
         ds = load_dataset(path)
         for item in ds:
-            group = re.split(r"\.rf\.", _relative(item.path, ds.root))[0]
+            group = photo_group(item.path, ds.root)
             if held_only and not is_held(group):
                 continue
             source = pooled_source(path, item.source) if len(datasets) > 1 else item.source

@@ -19,7 +19,6 @@ import argparse
 import dataclasses
 import json
 import os
-import re
 import sys
 from pathlib import Path
 
@@ -32,7 +31,7 @@ def held_links(dataset: str, out: str) -> int:
     """Link the held-out fifth of ``dataset``'s photos (with their labels) into ``out/images``,
     ``out/labels``; returns how many."""
     from polenet.data.dataset import load_dataset
-    from polenet.train.fit_ranker import _relative, is_held
+    from polenet.train.fit_ranker import is_held, photo_group
 
     ds = load_dataset(dataset)
     root = Path(out)
@@ -42,7 +41,7 @@ def held_links(dataset: str, out: str) -> int:
     (root / "labels").mkdir(parents=True, exist_ok=True)
     n = 0
     for item in ds:
-        if not is_held(re.split(r"\.rf\.", _relative(item.path, ds.root))[0]):
+        if not is_held(photo_group(item.path, ds.root)):
             continue
         photo = Path(item.path).resolve()
         label = photo.parent.parent / "labels" / (photo.stem + ".txt")

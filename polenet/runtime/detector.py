@@ -248,9 +248,8 @@ class Detector:
         self.sigma_px = float(sigma_px)
         #: the network's reach and column grid (working-size pixels, :func:`receptive_radius`) where the
         #: right image is windowed, else ``None``
-        self.window_reach = receptive_radius(meta.get("perception_config")) if right_window else None
-        if self.ranker is not None:
-            self.window_reach = None
+        self.window_reach = (receptive_radius(meta.get("perception_config"))
+                             if right_window and self.ranker is None else None)
 
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, rig: StereoRig | None = None,
@@ -305,10 +304,9 @@ class Detector:
             size = (max(8, round(w * scale)), max(8, round(h * scale)))
             interp = cv2.INTER_AREA if scale < 1.0 else cv2.INTER_LINEAR
             images = [cv2.resize(im, size, interpolation=interp) for im in images]
-        cx0, cx1 = 0, images[0].shape[1]
-        if (window is not None and self.window_reach is not None
-                and images[0].shape[1] % self.window_reach.width_multiple == 0):
-            ww = images[0].shape[1]
+        ww = images[0].shape[1]
+        cx0, cx1 = 0, ww
+        if window is not None and self.window_reach is not None and ww % self.window_reach.width_multiple == 0:
             reach, align, _ = self.window_reach
             cx0 = max(0, int(math.floor(window[0] * scale)) - reach) // align * align
             cx1 = max(int(math.ceil(window[1] * scale)) + reach, cx0 + 16)
@@ -317,7 +315,7 @@ class Detector:
             cx1 = cx0 + -(-(cx1 - cx0) // align) * align
             if cx1 > ww - align:
                 cx1 = ww
-        columns = None if (cx0, cx1) == (0, images[0].shape[1]) else (cx0, cx1)
+        columns = None if (cx0, cx1) == (0, ww) else (cx0, cx1)
         outs = run_perception(self.model, images, wl, self.top_k, self.min_area, maps=("segment_mask",), gain=gain,
                               columns=columns)
         if columns is not None and any(self._crosses_window_edge(o["labels"], o["stats"], columns, window, scale)

@@ -699,8 +699,8 @@ def partner_window(boxes: Sequence[Sequence[float]], rig: StereoRig,
     w = rig.image_size[0]
     if not len(boxes):
         return None
-    corners = np.array([[b[0], b[1]] for b in boxes] + [[b[2], b[1]] for b in boxes]
-                       + [[b[0], b[3]] for b in boxes] + [[b[2], b[3]] for b in boxes], np.float64)
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    corners = np.concatenate([b[:, [0, 1]], b[:, [2, 1]], b[:, [0, 3]], b[:, [2, 3]]])
     rays = np.c_[_undistort(corners, rig.K1, rig.D1), np.ones(len(corners))]
     pts = np.concatenate([rays * depth_range_m[0], rays * depth_range_m[1]])
     if np.any((pts @ rig.R.T + rig.T.reshape(1, 3))[:, 2] <= 0):

@@ -24,9 +24,9 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from polenet.runtime.rescore import Rescorer
 from polenet.runtime.features import (CONTEXT_OUTPUT, FEATURE_NAMES, PIXEL_SCORE, keep_segments, label_top_k,
                                       resample_labels, segment_features)
+from polenet.runtime.rescore import Rescorer
 
 __all__ = ["BOX_FEATURES", "CONTEXT_OUTPUT", "Ranker", "Proposals", "context_features", "feature_names",
            "make_proposals", "nms", "paint", "patches", "ranker_scores", "rank", "refine_boxes", "box_deltas",
